@@ -1,0 +1,50 @@
+# vdgns: every command a user needs. `make help` lists them.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The torch requirement installed first; the default is the CPU build this machine has on disk.
+# On a CUDA machine: make install TORCH="torch==2.5.1 --index-url https://download.pytorch.org/whl/cu124"
+TORCH ?= torch==2.13.0
+PRESET ?= paper
+ARGS ?=
+
+.DEFAULT_GOAL := help
+.PHONY: help install data test test-slow lint format bench bench-data clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
+	@echo "  variables: PRESET=$(PRESET) TORCH='$(TORCH)' ARGS='$(ARGS)'"
+
+install: $(VENV)/.installed ## create .venv and install vdgns with its dependencies (TORCH=... to choose torch)
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install $(TORCH)
+	$(BIN)/python -m pip install -e ".[dev]"
+	touch $@
+
+data: install ## make the data set of PRESET (paper by default; PRESET=tiny for seconds) under data/PRESET
+	$(BIN)/python -m data_gen --preset $(PRESET) $(ARGS)
+
+test: install ## run the default test suite (excludes slow tests)
+	$(BIN)/python -m pytest $(ARGS)
+
+test-slow: install ## run only the slow tests
+	$(BIN)/python -m pytest -m slow $(ARGS)
+
+lint: install ## ruff check and format check
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: install ## ruff format and autofix
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+bench-data: install ## time the paper data set end to end against one trajectory per launch
+	$(BIN)/python -m data_gen.bench $(ARGS)
+
+clean: ## remove caches (never data/, mlflow.db or checkpoints)
+	rm -rf .pytest_cache .ruff_cache build *.egg-info
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
