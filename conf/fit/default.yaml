@@ -1,0 +1,46 @@
+# `python -m vdgns.fit`: the paper's training set-up (REFERENCE.md section 5). Every value can be
+# overridden on the command line (`--trainer.max_epochs 5`, `--data.batch_size 16`, ...).
+seed_everything: 0
+trainer:
+  max_epochs: 50              # the authors: 50 epochs
+  accelerator: auto           # CPU here, a GPU when there is one
+  devices: 1                  # `--trainer.devices 2 --trainer.strategy ddp` for DDP
+  log_every_n_steps: 50
+  num_sanity_val_steps: 0
+  enable_progress_bar: true
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:              # best.ckpt by validation loss, and last.ckpt every epoch
+        monitor: val/loss
+        mode: min
+        save_top_k: 1
+        save_last: true
+        filename: best-epoch{epoch}-step{step}
+        auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:              # last.ckpt every 500 steps too, so a kill costs little
+        every_n_train_steps: 500
+        save_top_k: 0
+        save_last: true
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: epoch
+data:
+  root: data/paper
+  batch_size: 8               # states per batch and per device (the paper's 8)
+  history: 3                  # C past velocities
+  radius: null                # R: null = the data set's default_connectivity_radius (0.12)
+  first_frame: 100            # the first second is excluded
+  video_frames: null          # null = the whole video (80 frames, 4 s at 20 fps)
+  pairing: other              # a video of another trajectory of the same material
+  noise:
+    kind: gaussian            # the paper's; random_walk = DeepMind's; none
+    edge_std: 0.05
+    velocity_std: 0.002
+    wall_std: 0.0
+  val_split: test
+  val_state_stride: 10
+  num_workers: 0
+  seed: 0
+mlflow:
+  experiment: vdgns

@@ -1,0 +1,13 @@
+# Baseline: the same GNS with the one-hot material class as P (paper Table 2).
+model:
+  gns:
+    latent_size: 48
+    hidden_size: 48
+    hidden_layers: 1
+    message_passing_steps: 3
+    activation: tanh
+    layer_norm: false
+    residual: processor
+  loss: normalized
+  lr: 1.0e-4
+  lr_decay: 0.95

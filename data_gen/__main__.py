@@ -1,0 +1,68 @@
+"""``python -m data_gen --preset paper [key=value ...]``: make the data sets of a preset.
+
+Examples::
+
+    python -m data_gen --preset tiny                       # seconds, for tests
+    python -m data_gen --preset paper --jobs 2             # the paper's train/test/sweep splits
+    python -m data_gen --preset paper seed=1 splits.train.per_material=60
+    python -m data_gen --preset paper --shard 0/4          # one of 4 machines / array tasks
+    python -m data_gen --preset paper --merge              # join the shards
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from data_gen.config import ConfigError, apply_overrides, available_presets, load_preset
+from data_gen.generate import GenerationError, generate, merge, summary_text
+from vdgns.schema import SchemaError
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: need 0 <= I < N")
+    return i, n
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m data_gen", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--preset", default="paper", help=f"preset name {available_presets()} or a YAML file")
+    p.add_argument("--out", help="output folder (default: the preset's, e.g. data/paper)")
+    p.add_argument("--seed", type=int, help="base seed (every trajectory derives its own)")
+    p.add_argument("--jobs", type=int, help="local worker processes")
+    p.add_argument("--backgrounds", help="folder of background images (default: the 10 shipped photos)")
+    p.add_argument("--shard", type=parse_shard, help="make only shard I of N (then --merge)")
+    p.add_argument("--merge", action="store_true", help="join the parts made by shards")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="override any preset value")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = load_preset(args.preset)
+        named = {"out": args.out, "seed": args.seed, "jobs": args.jobs, "video.backgrounds": args.backgrounds}
+        extra = [f"{k}={v}" for k, v in named.items() if v is not None]
+        cfg = apply_overrides(cfg, extra + args.overrides)
+        if args.merge:
+            merge(cfg)
+            summary = {"simulated": 0, "particles": [], "time": 0.0, "sim_time": 0.0}
+        else:
+            summary = generate(cfg, shard=args.shard, progress=not args.quiet)
+        print(summary_text(cfg, summary))
+    except (ConfigError, GenerationError, SchemaError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,324 @@
+"""The LightningDataModule: states of the HDF5 splits, each paired with a video of its class.
+
+A sample is the state of trajectory k at frame t, i.e. the positions x_{t-C} .. x_t, with the
+target acceleration a_t = x_{t+1} - 2 x_t + x_{t-1}, and a video of *another* trajectory of the
+*same* material (the paper's class-matched batching), chosen anew every time the state is drawn.
+
+The pairing is decided by :class:`PairedSampler`, a ``DistributedSampler`` that yields
+``state * n_trajectories + video_trajectory`` codes: it is seeded by (seed, epoch), so every
+rank agrees on it, it varies between epochs, and each worker only decodes and reads. Graphs are
+built after the batch reaches its device (``on_after_batch_transfer``), with training noise only
+while the trainer trains; validation and test see clean data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import lightning as L
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from vdgns import schema
+from vdgns.features import Graph, NoiseConfig, Stats, build_graph
+
+PAIRINGS = ("other", "any")
+REPO = Path(__file__).resolve().parents[1]
+
+
+class DataError(ValueError):
+    """Bad data or data options; the message names the file or option and the fix."""
+
+
+def resolve_root(root: str | Path) -> Path:
+    """``root`` as given, or relative to the repository (so `data/paper` works from anywhere)."""
+    p = Path(root)
+    if not p.is_absolute() and not p.exists() and (REPO / p).exists():
+        return REPO / p
+    return p
+
+
+class StateDataset(Dataset):
+    """States of one split. Opens its HDF5 file lazily, once per worker process.
+
+    Args:
+        path: split file (``train.h5`` ...).
+        history: C, the number of past velocities.
+        first_frame: frames before it are never part of a state (the paper drops the first second).
+        video_frames: frames of each video fed to the encoder (``None``: all, i.e. the whole 4 s).
+        pairing: ``"other"`` - a video of another trajectory of the same material (the authors');
+            ``"any"`` - any video of the material, its own trajectory included.
+        state_stride: keep every n-th state (cheaper validation).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        history: int = 3,
+        first_frame: int = 100,
+        video_frames: int | None = None,
+        pairing: str = "other",
+        state_stride: int = 1,
+    ) -> None:
+        if pairing not in PAIRINGS:
+            raise DataError(f"pairing={pairing!r}: choose one of {PAIRINGS}")
+        if history < 1:
+            raise DataError(f"history={history}: need at least one past velocity")
+        self.path = Path(path)
+        self.info = schema.validate(self.path, min_frames=history + 2)
+        self.history, self.pairing = history, pairing
+        n_frames = self.info.n_frames
+        t0 = first_frame + history  # the whole input window lies after the excluded first second
+        if t0 > n_frames - 2:
+            raise DataError(
+                f"{self.path}: trajectories have {n_frames} frames, too few for first_frame={first_frame} "
+                f"and history={history} (need at least {t0 + 2}); lower data.first_frame or make longer trajectories"
+            )
+        self.frames = np.arange(t0, n_frames - 1, state_stride)  # current frame t of each state
+        self.names = self.info.names
+        self.material_index = np.array([schema.MATERIALS.index(m) for m in self.info.materials])
+        self.friction_angle = np.array(self.info.friction_angles)
+        self.n_traj = len(self.names)
+        self.video_frames = self.info.n_video_frames if video_frames is None else int(video_frames)
+        if not 1 <= self.video_frames <= self.info.n_video_frames:
+            raise DataError(
+                f"video_frames={video_frames}: the videos of {self.path} have {self.info.n_video_frames} frames"
+            )
+        # candidate videos of every trajectory: same material (and another trajectory for "other")
+        self.candidates: list[np.ndarray] = []
+        for k in range(self.n_traj):
+            same = np.flatnonzero(self.material_index == self.material_index[k])
+            if pairing == "other":
+                same = same[same != k]
+            if len(same) == 0:
+                m = schema.MATERIALS[self.material_index[k]]
+                raise DataError(
+                    f"{self.path}: material {m!r} has a single trajectory, so no video of another "
+                    f"trajectory to pair with; make more trajectories per material or use pairing='any'"
+                )
+            self.candidates.append(same)
+        self._file: h5py.File | None = None
+
+    def __len__(self) -> int:
+        return self.n_traj * len(self.frames)
+
+    def state(self, i: int) -> tuple[int, int]:
+        """(trajectory, frame t) of state ``i``."""
+        return i // len(self.frames), int(self.frames[i % len(self.frames)])
+
+    def draw_videos(self, states: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A random class-matched video trajectory for every state index in ``states``."""
+        traj = states // len(self.frames)
+        u = rng.random(len(states))
+        return np.array([self.candidates[k][int(x * len(self.candidates[k]))] for k, x in zip(traj, u)])
+
+    @property
+    def file(self) -> h5py.File:
+        if self._file is None:  # opened in the process that reads (each DataLoader worker its own)
+            self._file = h5py.File(self.path, "r")
+        return self._file
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_file"] = None
+        return state
+
+    def read_window(self, k: int, t: int) -> np.ndarray:
+        """Positions x_{t-C} .. x_{t+1}: (C + 2, N, 2) float32."""
+        return self.file[self.names[k]]["position"][t - self.history : t + 2]
+
+    def read_video(self, k: int) -> np.ndarray:
+        return self.file[self.names[k]]["video"][: self.video_frames]
+
+    def __getitem__(self, code: int) -> dict:
+        state, video = divmod(int(code), self.n_traj)
+        k, t = self.state(state)
+        w = torch.from_numpy(self.read_window(k, t)).transpose(0, 1)  # (N, C + 2, 2)
+        return {
+            "window": w[:, :-1],
+            "target": w[:, -1] - 2 * w[:, -2] + w[:, -3],
+            "video": torch.from_numpy(self.read_video(video)),
+            "material": int(self.material_index[k]),
+            "video_material": int(self.material_index[video]),
+            "trajectory": k,
+            "video_trajectory": video,
+            "frame": t,
+        }
+
+
+class PairedSampler(DistributedSampler):
+    """Shuffles states and pairs each with a class-matched video, anew every epoch.
+
+    Yields ``state * n_trajectories + video_trajectory``. A ``DistributedSampler``: with
+    ``num_replicas`` ranks each takes every ``num_replicas``-th code of the same sequence, and
+    Lightning calls ``set_epoch`` on it (and does not wrap it again).
+    """
+
+    def __init__(self, dataset: StateDataset, shuffle: bool = True, seed: int = 0,
+                 num_replicas: int = 1, rank: int = 0, drop_last: bool = False) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle,
+                         seed=seed, drop_last=drop_last)
+
+    def codes(self) -> np.ndarray:
+        ds: StateDataset = self.dataset
+        rng = np.random.default_rng([self.seed, self.epoch if self.shuffle else 0])
+        states = rng.permutation(len(ds)) if self.shuffle else np.arange(len(ds))
+        return states * ds.n_traj + ds.draw_videos(states, rng)
+
+    def __iter__(self):
+        codes = self.codes()
+        if self.drop_last:
+            codes = codes[: self.total_size]
+        else:
+            codes = np.concatenate([codes, codes[: self.total_size - len(codes)]])
+        return iter(codes[self.rank : self.total_size : self.num_replicas].tolist())
+
+
+def collate(samples: list[dict]) -> dict:
+    """Concatenate states of different particle counts into one flat batch."""
+    sizes = torch.tensor([s["window"].shape[0] for s in samples])
+    out = {
+        "window": torch.cat([s["window"] for s in samples]),
+        "target": torch.cat([s["target"] for s in samples]),
+        "batch": torch.repeat_interleave(torch.arange(len(samples)), sizes),
+        "video": torch.stack([s["video"] for s in samples]),
+    }
+    for key in ("material", "video_material", "trajectory", "video_trajectory", "frame"):
+        out[key] = torch.tensor([s[key] for s in samples])
+    return out
+
+
+@dataclass
+class Batch:
+    """What the LightningModules see: the graph and the per-state data."""
+
+    graph: Graph
+    video: Tensor  # (S, F, 64, 64, 3) uint8
+    material: Tensor  # (S,) class index of the state
+    video_material: Tensor  # (S,) class index of the paired video (always equal to material)
+    trajectory: Tensor
+    video_trajectory: Tensor
+    frame: Tensor
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def num_states(self) -> int:
+        return len(self.material)
+
+
+class VideoStateDataModule(L.LightningDataModule):
+    """Class-matched state/video batches of a data set made by ``make data``.
+
+    Args:
+        root: data folder with ``train.h5``, ``test.h5``, ``sweep.h5`` and ``metadata.json``.
+        batch_size: states per batch, per device (DDP multiplies it by the number of devices).
+        history: C past velocities (3 in the paper).
+        radius: connectivity radius R; ``None`` takes the data set's (0.12).
+        first_frame: frames before it are excluded (the first second).
+        video_frames: frames of each video fed to the encoder (``None``: all 80, 4 s at 20 fps).
+        pairing: ``"other"`` (a video of another trajectory of the same material, the authors') or
+            ``"any"`` (the state's own trajectory allowed).
+        noise: training noise (``kind``: gaussian as the paper, random_walk as DeepMind, or none).
+        val_split: split used for validation (the paper has train and test only).
+        val_state_stride: validate on every n-th state to keep validation cheap.
+        num_workers: DataLoader worker processes (each opens its own HDF5 handle).
+        seed: seed of shuffling and pairing.
+    """
+
+    def __init__(
+        self,
+        root: str = "data/paper",
+        batch_size: int = 8,
+        history: int = 3,
+        radius: float | None = None,
+        first_frame: int = 100,
+        video_frames: int | None = None,
+        pairing: str = "other",
+        noise: NoiseConfig = NoiseConfig(),  # noqa: B008 - a frozen-by-convention default
+        val_split: str = "test",
+        val_state_stride: int = 10,
+        num_workers: int = 0,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if pairing not in PAIRINGS:
+            raise DataError(f"data.pairing={pairing!r}: choose one of {PAIRINGS}")
+        if batch_size < 1:
+            raise DataError(f"data.batch_size={batch_size}: must be at least 1")
+        self.save_hyperparameters()
+        self.root = resolve_root(root)
+        self.noise = noise if isinstance(noise, NoiseConfig) else NoiseConfig(**noise)
+        self.metadata = schema.load_metadata(self.root)
+        self.stats = Stats.from_metadata(self.metadata, radius)
+        self._stats_device: dict = {}
+        self.datasets: dict[str, StateDataset] = {}
+
+    # ------------------------------------------------------------------ datasets and loaders
+    def dataset(self, split: str, state_stride: int = 1) -> StateDataset:
+        key = f"{split}/{state_stride}"
+        if key not in self.datasets:
+            path = schema.split_path(self.root, split)
+            if not path.exists():
+                raise DataError(
+                    f"{path} is missing: the data folder {self.root} has no {split!r} split; "
+                    f"{schema.REGENERATE}"
+                )
+            h = self.hparams
+            self.datasets[key] = StateDataset(path, h.history, h.first_frame, h.video_frames,
+                                              h.pairing, state_stride)
+        return self.datasets[key]
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit"):
+            self.dataset("train")
+            self.dataset(self.hparams.val_split, self.hparams.val_state_stride)
+        if stage in (None, "test"):
+            self.dataset("test")
+
+    def _loader(self, ds: StateDataset, shuffle: bool) -> DataLoader:
+        world, rank = 1, 0
+        if self.trainer is not None:
+            world, rank = self.trainer.world_size, self.trainer.global_rank
+        sampler = PairedSampler(ds, shuffle=shuffle, seed=self.hparams.seed, num_replicas=world, rank=rank)
+        nw = self.hparams.num_workers
+        return DataLoader(ds, batch_size=self.hparams.batch_size, sampler=sampler, collate_fn=collate,
+                          num_workers=nw, persistent_workers=nw > 0, pin_memory=False)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("train"), shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset(self.hparams.val_split, self.hparams.val_state_stride), shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("test"), shuffle=False)
+
+    # ------------------------------------------------------------------ graphs on the device
+    def stats_on(self, device: torch.device) -> Stats:
+        key = str(device)
+        if key not in self._stats_device:
+            self._stats_device[key] = self.stats.to(device)
+        return self._stats_device[key]
+
+    def make_batch(self, raw: dict, noise: NoiseConfig | None = None,
+                   generator: torch.Generator | None = None) -> Batch:
+        """Graph features (with ``noise`` if given) of a collated batch, on its device."""
+        stats = self.stats_on(raw["window"].device)
+        graph = build_graph(raw["window"], raw["batch"], stats, target=raw["target"], noise=noise,
+                            generator=generator)
+        return Batch(graph=graph, video=raw["video"], material=raw["material"],
+                     video_material=raw["video_material"], trajectory=raw["trajectory"],
+                     video_trajectory=raw["video_trajectory"], frame=raw["frame"])
+
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> Batch:
+        training = self.trainer is not None and self.trainer.training
+        return self.make_batch(batch, self.noise if training else None)
+
+
+def steps_per_epoch(n_states: int, batch_size: int, world_size: int = 1) -> int:
+    return math.ceil(n_states / (batch_size * world_size))

@@ -1,0 +1,31 @@
+"""Turn the errors a user can fix into one clear sentence instead of a traceback."""
+
+from __future__ import annotations
+
+import sys
+from contextlib import contextmanager
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    from vdgns.data import DataError
+    from vdgns.schema import SchemaError
+    from vdgns.tracking import TrackingError
+
+    errors: list[type[BaseException]] = [DataError, SchemaError, TrackingError]
+    try:
+        from vdgns.fit import UsageError
+
+        errors.append(UsageError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errors)
+
+
+@contextmanager
+def friendly():
+    """Print ``error: <message>`` and exit with status 2 for a user error."""
+    try:
+        yield
+    except user_errors() as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,156 @@
+"""Feature construction: velocities, wall distances, edges, normalisation and training noise.
+
+One implementation used by training, evaluation and rollouts alike, so a rollout sees exactly the
+features the model was trained on (REFERENCE.md section 3; DeepMind's learning_to_simulate).
+
+Shapes: a batch of S states with N particles in all. ``window`` (N, C + 1, 2) holds the positions
+x_{t-C} .. x_t (oldest first) of every particle, ``batch`` (N,) the state each particle belongs to.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from vdgns.neighbors import radius_graph
+
+
+@dataclass
+class Stats:
+    """Normalisation statistics of the training split (``metadata.json``) and the box geometry."""
+
+    vel_mean: Tensor
+    vel_std: Tensor
+    acc_mean: Tensor
+    acc_std: Tensor
+    edge_mean: Tensor
+    edge_std: Tensor
+    wall_mean: Tensor
+    wall_std: Tensor
+    bounds: Tensor  # (2, 2): [[x_lo, x_hi], [y_lo, y_hi]]
+    radius: float
+
+    @classmethod
+    def from_metadata(cls, meta: dict, radius: float | None = None) -> Stats:
+        t = {k: torch.tensor(meta[k], dtype=torch.float32) for k in cls.__dataclass_fields__ if k in meta}
+        return cls(
+            **{k: t[k] for k in ("vel_mean", "vel_std", "acc_mean", "acc_std", "edge_mean",
+                                 "edge_std", "wall_mean", "wall_std", "bounds")},
+            radius=float(meta["default_connectivity_radius"] if radius is None else radius),
+        )
+
+    def to(self, device) -> Stats:
+        return Stats(**{k: v.to(device) if isinstance(v, Tensor) else v for k, v in vars(self).items()})
+
+    def normalise_acc(self, acc: Tensor) -> Tensor:
+        return (acc - self.acc_mean) / self.acc_std
+
+    def denormalise_acc(self, acc: Tensor) -> Tensor:
+        return acc * self.acc_std + self.acc_mean
+
+
+@dataclass
+class NoiseConfig:
+    """Training noise. ``gaussian``: the paper's i.i.d. noise, std ``edge_std`` on the normalised
+    edge attributes and ``velocity_std`` on the velocities (per frame, box units), optionally
+    ``wall_std`` on the wall distances (the authors' code). ``random_walk``: DeepMind's random walk on
+    the input positions, std ``random_walk_std`` at the last step, with the target corrected.
+    """
+
+    kind: str = "gaussian"  # "gaussian" | "random_walk" | "none"
+    edge_std: float = 0.05
+    velocity_std: float = 0.002
+    wall_std: float = 0.0
+    random_walk_std: float = 6.7e-4
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("gaussian", "random_walk", "none"):
+            raise ValueError(f"noise.kind={self.kind!r}: choose 'gaussian', 'random_walk' or 'none'")
+
+    def scaled(self, fraction: float) -> NoiseConfig:
+        """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
+        return NoiseConfig(self.kind, self.edge_std * fraction, self.velocity_std * fraction,
+                           self.wall_std * fraction, self.random_walk_std * fraction)
+
+
+@dataclass
+class Graph:
+    """Model inputs of a batch of states (physical encoding not yet appended)."""
+
+    x: Tensor  # (N, 2C + 4) normalised velocities (newest first) and wall distances
+    edge_index: Tensor  # (2, E) senders, receivers
+    edge_attr: Tensor  # (E, 3) normalised [|d|, d_x, d_y]
+    batch: Tensor  # (N,) state index of every particle
+    position: Tensor  # (N, 2) current positions x_t (noisy when noise is on)
+    velocity: Tensor  # (N, 2) current velocity x_t - x_{t-1} (noisy when noise is on)
+    target: Tensor | None = None  # (N, 2) raw target acceleration (corrected for random-walk noise)
+
+
+def velocities(window: Tensor) -> Tensor:
+    """(N, C, 2) velocities v_t, v_{t-1}, ... (newest first) of a (N, C + 1, 2) window."""
+    return (window[:, 1:] - window[:, :-1]).flip(1)
+
+
+def wall_distances(pos: Tensor, bounds: Tensor, radius: float) -> Tensor:
+    """(N, 4) distances to the left, right, bottom, top walls, clipped to [-R, R]."""
+    d = torch.stack(
+        [pos[:, 0] - bounds[0, 0], bounds[0, 1] - pos[:, 0], pos[:, 1] - bounds[1, 0], bounds[1, 1] - pos[:, 1]],
+        dim=1,
+    )
+    return d.clamp(-radius, radius)
+
+
+def edge_attributes(pos: Tensor, edge_index: Tensor) -> Tensor:
+    """(E, 3) raw ``[|d|, d_x, d_y]`` with d = x_receiver - x_sender."""
+    d = pos[edge_index[1]] - pos[edge_index[0]]
+    return torch.cat([d.norm(dim=1, keepdim=True), d], dim=1)
+
+
+def build_graph(
+    window: Tensor,
+    batch: Tensor,
+    stats: Stats,
+    target: Tensor | None = None,
+    noise: NoiseConfig | None = None,
+    generator: torch.Generator | None = None,
+) -> Graph:
+    """Graph of a batch of states: edges within R, normalised node and edge features, noise.
+
+    ``target`` is the raw acceleration x_{t+1} - 2 x_t + x_{t-1}; with random-walk noise it is
+    corrected so that the model learns to undo the noise (Sanchez-Gonzalez et al. 2020).
+    """
+    noise = noise if noise is not None and noise.kind != "none" else None
+
+    def randn_like(x: Tensor) -> Tensor:
+        return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+
+    if noise is not None and noise.kind == "random_walk":
+        c = window.shape[1] - 1
+        step = randn_like(window[:, 1:]) * (noise.random_walk_std / c**0.5)
+        walk = torch.cat([torch.zeros_like(window[:, :1]), step.cumsum(1)], dim=1)
+        window = window + walk
+        if target is not None:  # x_{t+1} + n_t - 2 (x_t + n_t) + (x_{t-1} + n_{t-1})
+            target = target - walk[:, -1] + walk[:, -2]
+    vel = velocities(window)  # (N, C, 2)
+    if noise is not None and noise.kind == "gaussian" and noise.velocity_std > 0:
+        vel = vel + randn_like(vel) * noise.velocity_std
+    pos = window[:, -1]
+    wall = wall_distances(pos, stats.bounds, stats.radius)
+    if noise is not None and noise.kind == "gaussian" and noise.wall_std > 0:
+        wall = wall + randn_like(wall) * noise.wall_std
+    edge_index = radius_graph(pos, stats.radius, batch=batch, loop=True)
+    edge_attr = (edge_attributes(pos, edge_index) - stats.edge_mean) / stats.edge_std
+    if noise is not None and noise.kind == "gaussian" and noise.edge_std > 0:
+        edge_attr = edge_attr + randn_like(edge_attr) * noise.edge_std
+    x = torch.cat(
+        [((vel - stats.vel_mean) / stats.vel_std).flatten(1), (wall - stats.wall_mean) / stats.wall_std], dim=1
+    )
+    return Graph(x=x, edge_index=edge_index, edge_attr=edge_attr, batch=batch, position=pos,
+                 velocity=vel[:, 0], target=target)
+
+
+def node_feature_size(history: int) -> int:
+    """Size of ``Graph.x``: 2 C velocities + 4 wall distances."""
+    return 2 * history + 4

@@ -1,0 +1,219 @@
+"""``python -m vdgns.fit --model {vdgns,baseline} [--preset tiny] [--section.key value ...]``
+
+Trains VDGNS or the one-hot baseline with the paper's hyper-parameters from ``conf/`` (LightningCLI:
+every ``__init__`` argument of the model, the data module and the Trainer is an option, and
+``--help`` lists them all), logging everything to MLflow. Examples::
+
+    python -m vdgns.fit --model vdgns
+    python -m vdgns.fit --model baseline --preset tiny --trainer.max_epochs 5
+    python -m vdgns.fit --model vdgns --model.gns.latent_size 128 --data.pairing any
+    python -m vdgns.fit --model vdgns --resume last          # continue the latest vdgns run
+    MLFLOW_TRACKING_URI=http://127.0.0.1:5000 python -m vdgns.fit --model vdgns
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from vdgns.tracking import MLflowConfig
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+PRESETS = ("paper", "tiny")
+
+
+class UsageError(ValueError):
+    """A bad command line; the message says what is valid."""
+
+
+def _pop_choice(argv: list[str], flag: str, choices, default: str) -> tuple[str, list[str]]:
+    """Take ``--flag NAME`` / ``--flag=NAME`` (a bare name, not ``--flag.key``) out of argv."""
+    rest, value = [], default
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == flag or a.startswith(flag + "="):
+            if a == flag:
+                if i + 1 >= len(argv):
+                    raise UsageError(f"{flag} needs a value: one of {', '.join(choices)}")
+                value, i = argv[i + 1], i + 2
+            else:
+                value, i = a.split("=", 1)[1], i + 1
+            if value not in choices:
+                raise UsageError(f"{flag} {value!r} is not known: choose one of {', '.join(choices)}")
+            continue
+        rest.append(a)
+        i += 1
+    return value, rest
+
+
+def config_files(model: str, preset: str) -> list[str]:
+    files = [CONF / "fit" / "default.yaml", CONF / "model" / f"{model}.yaml"]
+    preset_file = CONF / "fit" / f"{preset}.yaml"
+    if preset_file.exists():
+        files.append(preset_file)
+    return [str(f) for f in files]
+
+
+def build_cli(model: str, preset: str, args: list[str]):
+    """The LightningCLI of ``model`` (instantiated, not run)."""
+    from lightning.pytorch.cli import LightningCLI
+
+    from vdgns.data import VideoStateDataModule
+    from vdgns.modules import MODELS
+
+    class CLI(LightningCLI):
+        def add_arguments_to_parser(self, parser) -> None:
+            parser.add_class_arguments(MLflowConfig, "mlflow")
+            parser.add_argument(
+                "--resume", type=str | None, default=None,
+                help="continue a killed run from its last checkpoint, in the same MLflow run: 'last' "
+                     "(the latest run of this model in the experiment) or an MLflow run id",
+            )
+            parser.add_argument("--checkpoint_dir", type=str, default="checkpoints",
+                                help="checkpoints go to <checkpoint_dir>/<experiment id>/<run id>/")
+            parser.add_argument("--evaluate", type=bool, default=True,
+                                help="run the evaluation callbacks on the test split at the end")
+            parser.link_arguments("data.history", "model.history")
+
+    description = (f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (__doc__ or ""))
+    return CLI(
+        MODELS[model], VideoStateDataModule, args=args, run=False, save_config_callback=None,
+        seed_everything_default=0, auto_configure_optimizers=False,
+        parser_kwargs={"default_config_files": config_files(model, preset), "description": description},
+    )
+
+
+def main(argv: list[str] | None = None) -> str | None:
+    """Train; returns the MLflow run id (None on ranks other than 0)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    from vdgns.modules import MODELS
+
+    model_name, argv = _pop_choice(argv, "--model", list(MODELS), "vdgns")
+    preset, argv = _pop_choice(argv, "--preset", PRESETS, "paper")
+    cli = build_cli(model_name, preset, argv)
+    return run(cli, model_name, preset)
+
+
+def run(cli, model_name: str, preset: str) -> str | None:
+    import mlflow
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    from vdgns import tracking
+    from vdgns.checkpoint import AtomicCheckpointIO
+    from vdgns.version import code_version
+
+    cfg = cli.config
+    trainer, model, dm = cli.trainer, cli.model, cli.datamodule
+    uri = tracking.resolve_tracking_uri(cfg.mlflow.tracking_uri)
+    tracking.configure_client()
+    tracking.check_reachable(uri)
+    rank0 = rank_zero_only.rank == 0
+
+    run_id = ckpt_path = None
+    ckpt_root = Path(cfg.checkpoint_dir)
+    if cfg.resume:
+        previous = (tracking.latest_run(uri, cfg.mlflow.experiment, model_name) if cfg.resume == "last"
+                    else tracking.get_run(uri, cfg.resume))
+        if previous is None:
+            raise tracking.TrackingError(
+                f"--resume last: no {model_name} run in experiment {cfg.mlflow.experiment!r} of {uri}; "
+                f"start one without --resume"
+            )
+        if previous.data.tags.get("model", model_name) != model_name:
+            raise UsageError(
+                f"run {previous.info.run_id} is a {previous.data.tags.get('model')} run; "
+                f"resume it with --model {previous.data.tags.get('model')}"
+            )
+        run_id = previous.info.run_id
+        ckpt_path = ckpt_root / previous.info.experiment_id / run_id / "last.ckpt"
+        if not ckpt_path.exists():
+            raise UsageError(f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
+                             f"with another --checkpoint_dir?)")
+
+    meta = dm.metadata
+    seed = cfg.seed_everything
+    tags = {
+        "model": model_name, "preset": str(meta.get("preset", preset)), "dataset": str(dm.root),
+        "dataset_hash": str(meta.get("dataset_hash")), "seed": str(seed), "code_version": code_version(),
+        **cfg.mlflow.tags,
+    }
+    run_name = cfg.mlflow.run_name or f"{model_name}-{tags['preset']}-s{seed}"
+    logger = MLFlowLogger(experiment_name=cfg.mlflow.experiment, run_name=run_name, tracking_uri=uri,
+                          tags=tags, log_model=False, run_id=run_id)
+    trainer.loggers = [logger]
+    trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+    if rank0:
+        run_id = logger.run_id
+        ckpt_dir = ckpt_root / logger.experiment_id / run_id
+        for cb in trainer.checkpoint_callbacks:
+            cb.dirpath = str(ckpt_dir)
+        if cfg.resume is None:
+            params = {k: v for k, v in _flatten(cli.parser.dump(cfg, format="json")).items()
+                      if not k.startswith(("trainer.callbacks", "config"))}
+            logger.log_hyperparams(params)
+            with tempfile.TemporaryDirectory() as tmp:
+                (Path(tmp) / "config.yaml").write_text(cli.parser.dump(cfg, skip_none=False))
+                (Path(tmp) / "metadata.json").write_text(json.dumps(meta, indent=2))
+                logger.experiment.log_artifact(run_id, str(Path(tmp) / "config.yaml"))
+                logger.experiment.log_artifact(run_id, str(Path(tmp) / "metadata.json"))
+    trainer.fit(model, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    if not rank0:
+        return None
+    if trainer.interrupted:
+        print(f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`")
+        return run_id
+    _log_model(uri, run_id, model, trainer)
+    exp = logger.experiment_id
+    print(f"\nMLflow run {run_id} ({run_name}) in experiment {cfg.mlflow.experiment!r} [{uri}]")
+    print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{run_id}")
+    print(f"  model:  mlflow.pytorch.load_model('runs:/{run_id}/model')")
+    return run_id
+
+
+def _log_model(uri: str, run_id: str, model, trainer) -> None:
+    """Checkpoints as artifacts and the model with ``mlflow.pytorch`` (loadable by run id)."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    for cb in trainer.checkpoint_callbacks:
+        for path in {cb.best_model_path, cb.last_model_path} - {""}:
+            if os.path.exists(path):
+                client.log_artifact(run_id, path, artifact_path="checkpoints")
+    mlflow.set_tracking_uri(uri)
+    with mlflow.start_run(run_id=run_id):
+        trainer_ref, model._trainer = model._trainer, None  # do not pickle the trainer
+        try:
+            mlflow.pytorch.log_model(model.cpu().eval(), name="model")
+        finally:
+            model._trainer = trainer_ref
+
+
+def _flatten(text: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+
+    def walk(node, prefix=""):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        else:
+            out[prefix.rstrip(".")] = json.dumps(node) if isinstance(node, (list, dict)) else str(node)
+
+    walk(json.loads(text))
+    return out
+
+
+def cli_main() -> int:
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())

@@ -1,0 +1,251 @@
+"""LightningModules: :class:`VDGNS` (VideoEncoder + GNS, trained end to end) and :class:`Baseline`
+(the same GNS fed the one-hot material class). Both share one step implementation
+(:class:`Simulator`); they differ only in where the physical encoding P comes from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchmetrics import MeanMetric
+
+from vdgns.features import Graph, Stats, node_feature_size
+from vdgns.models import GNS, VideoEncoder
+from vdgns.schema import MATERIALS
+
+LOSSES = ("normalized", "raw")
+
+
+@dataclass
+class GNSConfig:
+    """GNS sizes (paper Table 2 by default).
+
+    Args:
+        latent_size: node and edge latent size (48).
+        hidden_size: width of the hidden layers of every MLP (48).
+        hidden_layers: hidden layers per MLP (1).
+        message_passing_steps: M, processor blocks with unshared weights (3).
+        activation: tanh (paper), relu, silu or gelu.
+        layer_norm: LayerNorm after encoder/processor MLPs (DeepMind) - off in the paper.
+        residual: "processor" (one residual around the processor, the authors'), "block"
+            (per block, DeepMind) or "none".
+    """
+
+    latent_size: int = 48
+    hidden_size: int = 48
+    hidden_layers: int = 1
+    message_passing_steps: int = 3
+    activation: str = "tanh"
+    layer_norm: bool = False
+    residual: str = "processor"
+
+
+@dataclass
+class VideoEncoderConfig:
+    """Video encoder sizes (paper Table 2 by default).
+
+    Args:
+        frame_layers: per-frame MLP widths after flattening 64x64x3 (256, 192, 192), tanh.
+        lstm_input: linear projection of each frame code before the LSTM (32).
+        lstm_hidden: LSTM hidden size (32).
+    """
+
+    frame_layers: list[int] = field(default_factory=lambda: [256, 192, 192])
+    lstm_input: int = 32
+    lstm_hidden: int = 32
+
+
+class Simulator(L.LightningModule):
+    """What VDGNS and the baseline share: the GNS, the loss, the metrics, the optimiser.
+
+    Args:
+        gns: GNS sizes.
+        encoding_dim: size of the physical encoding P (4 = number of materials, as the one-hot).
+        history: C past velocities in the node features (must match data.history).
+        loss: "normalized" - MSE of z-scored accelerations (DeepMind); "raw" - MSE of the raw
+            accelerations (the authors'). Metrics are always in raw units.
+        lr: Adam learning rate (1e-4).
+        lr_decay: multiplied into the learning rate every epoch (0.95).
+    """
+
+    model_name = "simulator"
+
+    def __init__(
+        self,
+        gns: GNSConfig = GNSConfig(),  # noqa: B008
+        encoding_dim: int = 4,
+        history: int = 3,
+        loss: str = "normalized",
+        lr: float = 1e-4,
+        lr_decay: float = 0.95,
+    ) -> None:
+        super().__init__()
+        if loss not in LOSSES:
+            raise ValueError(f"model.loss={loss!r}: choose one of {LOSSES}")
+        gns = gns if isinstance(gns, GNSConfig) else GNSConfig(**gns)
+        self.save_hyperparameters(logger=False)
+        self.gns = GNS(node_in=node_feature_size(history) + encoding_dim, edge_in=3, **asdict(gns))
+        # normalisation statistics travel with the weights, so a checkpoint or an MLflow model
+        # simulates without its data set; filled from the data module at the first fit/test
+        for name, shape in (("vel", 2), ("acc", 2), ("edge", 3), ("wall", 4)):
+            self.register_buffer(f"{name}_mean", torch.zeros(shape))
+            self.register_buffer(f"{name}_std", torch.ones(shape))
+        self.register_buffer("bounds", torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
+        self.register_buffer("radius", torch.tensor(0.12))
+        self.register_buffer("stats_ready", torch.tensor(False))
+        self.val_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
+        self.test_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
+
+    # ------------------------------------------------------------------ statistics
+    def set_stats(self, stats: Stats) -> None:
+        for name in ("vel", "acc", "edge", "wall"):
+            getattr(self, f"{name}_mean").copy_(getattr(stats, f"{name}_mean"))
+            getattr(self, f"{name}_std").copy_(getattr(stats, f"{name}_std"))
+        self.bounds.copy_(stats.bounds)
+        self.radius.fill_(stats.radius)
+        self.stats_ready.fill_(True)
+
+    @property
+    def stats(self) -> Stats:
+        return Stats(
+            **{f"{n}_{s}": getattr(self, f"{n}_{s}") for n in ("vel", "acc", "edge", "wall") for s in ("mean", "std")},
+            bounds=self.bounds, radius=float(self.radius),
+        )
+
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is not None and not bool(self.stats_ready):
+            self.set_stats(dm.stats)
+        if dm is not None and dm.hparams.history != self.hparams.history:
+            raise ValueError(
+                f"model.history={self.hparams.history} but data.history={dm.hparams.history}: set both to the same C"
+            )
+
+    # ------------------------------------------------------------------ the model
+    def physical_encoding(self, batch) -> Tensor:
+        """(S, P) physical encoding of every state of the batch."""
+        raise NotImplementedError
+
+    def predict_normalized(self, graph: Graph, encoding: Tensor) -> Tensor:
+        """(N, 2) z-scored accelerations; ``encoding`` (S, P) is appended to every node of its state."""
+        x = torch.cat([graph.x, encoding[graph.batch]], dim=1)
+        return self.gns(x, graph.edge_index, graph.edge_attr)
+
+    def predict_acceleration(self, graph: Graph, encoding: Tensor) -> Tensor:
+        """(N, 2) raw accelerations (box units per frame^2)."""
+        return self.stats.denormalise_acc(self.predict_normalized(graph, encoding))
+
+    def model_step(self, batch) -> tuple[Tensor, Tensor]:
+        """Loss and per-state one-step MSE (raw units) of a batch."""
+        encoding = self.physical_encoding(batch)
+        stats = self.stats
+        pred = self.predict_normalized(batch.graph, encoding)
+        target = batch.graph.target
+        if self.hparams.loss == "normalized":
+            loss = F.mse_loss(pred, stats.normalise_acc(target))
+        else:
+            loss = F.mse_loss(stats.denormalise_acc(pred), target)
+        err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
+        per_state = torch.zeros(batch.num_states, device=err.device).index_add_(0, batch.graph.batch, err)
+        counts = torch.bincount(batch.graph.batch, minlength=batch.num_states).clamp(min=1)
+        return loss, per_state / counts
+
+    def training_step(self, batch, batch_idx: int) -> Tensor:
+        loss, _ = self.model_step(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch.num_states)
+        return loss
+
+    def _eval_step(self, batch, prefix: str, metrics: nn.ModuleDict) -> Tensor:
+        loss, mse = self.model_step(batch)
+        self.log(f"{prefix}/loss", loss, prog_bar=prefix == "val", batch_size=batch.num_states, sync_dist=True)
+        self.log(f"{prefix}/one_step_mse", mse.mean(), batch_size=batch.num_states, sync_dist=True)
+        for i, m in enumerate(MATERIALS):
+            sel = batch.material == i
+            if sel.any():
+                metrics[m].update(mse[sel])
+        return loss
+
+    def _log_materials(self, prefix: str, metrics: nn.ModuleDict) -> None:
+        for m, metric in metrics.items():
+            if metric.update_called:
+                self.log(f"{prefix}/one_step_mse/{m}", metric.compute())
+            metric.reset()
+
+    def validation_step(self, batch, batch_idx: int) -> Tensor:
+        return self._eval_step(batch, "val", self.val_mse)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_materials("val", self.val_mse)
+
+    def test_step(self, batch, batch_idx: int) -> Tensor:
+        return self._eval_step(batch, "test", self.test_mse)
+
+    def on_test_epoch_end(self) -> None:
+        self._log_materials("test", self.test_mse)
+
+    def configure_optimizers(self):
+        opt = torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=self.hparams.lr_decay)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+
+
+class VDGNS(Simulator):
+    """Video-Driven GNS: P = VideoEncoder(video of another trajectory of the same material).
+
+    Args:
+        video_encoder: video encoder sizes (paper Table 2 by default).
+    """
+
+    model_name = "vdgns"
+
+    def __init__(
+        self,
+        gns: GNSConfig = GNSConfig(),  # noqa: B008
+        video_encoder: VideoEncoderConfig = VideoEncoderConfig(),  # noqa: B008
+        encoding_dim: int = 4,
+        history: int = 3,
+        loss: str = "normalized",
+        lr: float = 1e-4,
+        lr_decay: float = 0.95,
+    ) -> None:
+        super().__init__(gns, encoding_dim, history, loss, lr, lr_decay)
+        ve = video_encoder if isinstance(video_encoder, VideoEncoderConfig) else VideoEncoderConfig(**video_encoder)
+        self.save_hyperparameters(logger=False)
+        self.video_encoder = VideoEncoder(encoding_dim=encoding_dim, **asdict(ve))
+
+    def encode_video(self, video: Tensor, lengths: Tensor | None = None) -> Tensor:
+        """(B, P) physical encodings of (B, F, 64, 64, 3) uint8 videos."""
+        return self.video_encoder(video, lengths=lengths)
+
+    def physical_encoding(self, batch) -> Tensor:
+        return self.encode_video(batch.video)
+
+
+class Baseline(Simulator):
+    """The paper's baseline: the same GNS with P = one-hot material class (4 values)."""
+
+    model_name = "baseline"
+
+    def __init__(
+        self,
+        gns: GNSConfig = GNSConfig(),  # noqa: B008
+        history: int = 3,
+        loss: str = "normalized",
+        lr: float = 1e-4,
+        lr_decay: float = 0.95,
+    ) -> None:
+        super().__init__(gns, len(MATERIALS), history, loss, lr, lr_decay)
+        self.save_hyperparameters(logger=False)
+
+    def one_hot(self, material: Tensor) -> Tensor:
+        return F.one_hot(material, len(MATERIALS)).to(self.dtype)
+
+    def physical_encoding(self, batch) -> Tensor:
+        return self.one_hot(batch.material)
+
+
+MODELS: dict[str, type[Simulator]] = {"vdgns": VDGNS, "baseline": Baseline}

@@ -1,0 +1,56 @@
+"""Rollouts: the learned simulator applied to its own predictions, many trajectories at once.
+
+Uses the same feature construction as training (:func:`vdgns.features.build_graph`, no noise)
+and the semi-implicit Euler integrator with dt = 1 frame.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from vdgns.features import build_graph
+from vdgns.models import semi_implicit_euler
+
+
+@torch.no_grad()
+def rollout(
+    model,
+    window: Tensor,
+    batch: Tensor,
+    encoding: Tensor,
+    n_steps: int,
+    escape: float = 0.5,
+) -> tuple[Tensor, Tensor]:
+    """Roll ``n_steps`` frames forward from the (N, C + 1, 2) ``window`` of S states.
+
+    Args:
+        model: a :class:`vdgns.modules.Simulator` (uses its statistics and GNS).
+        window: positions x_{t-C} .. x_t of every particle.
+        batch: (N,) state index of every particle.
+        encoding: (S, P) physical encoding of every state.
+        n_steps: frames to predict.
+        escape: a state whose particles leave the box by more than this (box units) or become
+            non-finite is diverged: it is frozen and its remaining frames are NaN.
+
+    Returns:
+        positions (n_steps, N, 2) float32 of the predicted frames x_{t+1} .. x_{t+n}, and a (S,)
+        bool tensor of diverged states.
+    """
+    stats = model.stats
+    n_states = encoding.shape[0]
+    diverged = torch.zeros(n_states, dtype=torch.bool, device=window.device)
+    out = torch.empty((n_steps, *window.shape[:1], 2), dtype=window.dtype, device=window.device)
+    lo, hi = stats.bounds[:, 0] - escape, stats.bounds[:, 1] + escape
+    for step in range(n_steps):
+        graph = build_graph(window, batch, stats)
+        acc = model.predict_acceleration(graph, encoding)
+        pos, _ = semi_implicit_euler(graph.position, graph.velocity, acc)
+        bad_node = ~torch.isfinite(pos).all(1) | (pos < lo).any(1) | (pos > hi).any(1)
+        bad = torch.zeros_like(diverged).index_fill_(0, batch[bad_node], True)
+        diverged |= bad
+        frozen = diverged[batch]
+        pos = torch.where(frozen[:, None], window[:, -1], pos)
+        window = torch.cat([window[:, 1:], pos[:, None]], dim=1)
+        out[step] = torch.where(frozen[:, None], torch.full_like(pos, float("nan")), pos)
+    return out, diverged

@@ -1,0 +1,104 @@
+"""MLflow plumbing shared by the entry points: where the store is, a fast reachability check,
+the logger of a run, and finding runs again (by id, or the latest of a model)."""
+
+from __future__ import annotations
+
+import os
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+
+
+class TrackingError(RuntimeError):
+    """The tracking store cannot be used; the message names the URI and the fix."""
+
+
+@dataclass
+class MLflowConfig:
+    """Experiment tracking.
+
+    Args:
+        tracking_uri: MLflow store; default ``$MLFLOW_TRACKING_URI`` or ``sqlite:///mlflow.db``
+            (an embedded file, nothing to start). ``http://127.0.0.1:5000`` for an ``mlflow server``.
+        experiment: experiment name; baseline and VDGNS runs of one study share it.
+        run_name: ``None``: ``<model>-<preset>-s<seed>``.
+        tags: extra tags of the run.
+    """
+
+    tracking_uri: str | None = None
+    experiment: str = "vdgns"
+    run_name: str | None = None
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+def resolve_tracking_uri(uri: str | None = None) -> str:
+    return uri or os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+
+
+def check_reachable(uri: str, timeout: float = 5.0) -> None:
+    """Fail within ``timeout`` seconds, with the fix, when an HTTP tracking server does not answer."""
+    if not uri.startswith(("http://", "https://")):
+        return
+    url = uri.rstrip("/") + "/health"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as r:  # noqa: S310 - the user's own URI
+            if r.status == 200:
+                return
+            reason = f"HTTP {r.status}"
+    except (urllib.error.URLError, OSError, ValueError) as e:
+        reason = str(getattr(e, "reason", e))
+    raise TrackingError(
+        f"the MLflow tracking server {uri} does not answer ({reason}). Start one with "
+        f"`make mlflow-server` (or `mlflow server --host 127.0.0.1 --port PORT`), or log to the "
+        f"embedded store instead: unset MLFLOW_TRACKING_URI / pass --mlflow.tracking_uri "
+        f"{DEFAULT_TRACKING_URI}"
+    )
+
+
+def configure_client() -> None:
+    """Short HTTP retries so a server that dies mid-run fails in seconds, not minutes."""
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+
+
+def get_run(uri: str, run_id: str):
+    """The MLflow run ``run_id`` in ``uri``, or a :class:`TrackingError` that says where to look."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    try:
+        return client.get_run(run_id)
+    except MlflowException:
+        raise TrackingError(
+            f"there is no MLflow run {run_id!r} in {uri}: list runs with `mlflow ui "
+            f"--backend-store-uri {uri}` (or check --mlflow.tracking_uri / MLFLOW_TRACKING_URI)"
+        ) from None
+
+
+def latest_run(uri: str, experiment: str, model: str | None = None, finished_only: bool = False):
+    """The most recent run of ``experiment`` (of ``model`` if given), or None."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    filters = []
+    if model:
+        filters.append(f"tags.model = '{model}'")
+    if finished_only:
+        filters.append("attributes.status = 'FINISHED'")
+    runs = client.search_runs(
+        [exp.experiment_id], filter_string=" and ".join(filters), order_by=["attributes.start_time DESC"],
+        max_results=1,
+    )
+    return runs[0] if runs else None
+
+
+def ui_command(uri: str) -> str:
+    if uri.startswith(("http://", "https://")):
+        return f"open {uri}"
+    return f"mlflow ui --backend-store-uri {uri} --port 5000   (then open http://127.0.0.1:5000)"
