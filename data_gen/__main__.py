@@ -31,13 +31,19 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m data_gen", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m data_gen",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--preset", default="paper", help=f"preset name {available_presets()} or a YAML file")
+    p.add_argument(
+        "--preset", default="paper", help=f"preset name {available_presets()} or a YAML file"
+    )
     p.add_argument("--out", help="output folder (default: the preset's, e.g. data/paper)")
     p.add_argument("--seed", type=int, help="base seed (every trajectory derives its own)")
     p.add_argument("--jobs", type=int, help="local worker processes")
-    p.add_argument("--backgrounds", help="folder of background images (default: the 10 shipped photos)")
+    p.add_argument(
+        "--backgrounds", help="folder of background images (default: the 10 shipped photos)"
+    )
     p.add_argument("--shard", type=parse_shard, help="make only shard I of N (then --merge)")
     p.add_argument("--merge", action="store_true", help="join the parts made by shards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -49,7 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = load_preset(args.preset)
-        named = {"out": args.out, "seed": args.seed, "jobs": args.jobs, "video.backgrounds": args.backgrounds}
+        named = {
+            "out": args.out,
+            "seed": args.seed,
+            "jobs": args.jobs,
+            "video.backgrounds": args.backgrounds,
+        }
         extra = [f"{k}={v}" for k, v in named.items() if v is not None]
         cfg = apply_overrides(cfg, extra + args.overrides)
         if args.merge:

@@ -88,7 +88,9 @@ def _same_kind(old, new) -> bool:
     if isinstance(old, bool) or isinstance(new, bool):
         return isinstance(old, bool) and isinstance(new, bool)
     if isinstance(old, (int, float)):
-        return isinstance(new, (int, float)) and not (isinstance(old, int) and isinstance(new, float))
+        return isinstance(new, (int, float)) and not (
+            isinstance(old, int) and isinstance(new, float)
+        )
     return isinstance(new, type(old))
 
 

@@ -66,7 +66,8 @@ def plan(cfg: dict) -> dict[str, list[Spec]]:
                 for _ in range(sc["per_material"])
             ]
         specs[split] = [
-            Spec(split, i, m, a, trajectory_seed(cfg["seed"], split, i)) for i, (m, a) in enumerate(items)
+            Spec(split, i, m, a, trajectory_seed(cfg["seed"], split, i))
+            for i, (m, a) in enumerate(items)
         ]
     return specs
 
@@ -119,13 +120,27 @@ def make_chunk(cfg: dict, split: str, chunk: int, specs: list[Spec], out: Path) 
         for s, disc, pos, (colour, opacity, bg) in zip(specs, discs, positions, styles):
             name, image = backgrounds[bg]
             video = render.render_video(
-                pos, colour, opacity, image, stride=vc["stride"], size=vc["size"],
-                particle_radius_px=vc["particle_radius_px"], closing=vc["closing"],
+                pos,
+                colour,
+                opacity,
+                image,
+                stride=vc["stride"],
+                size=vc["size"],
+                particle_radius_px=vc["particle_radius_px"],
+                closing=vc["closing"],
             )
             traj = schema.Trajectory(
-                position=pos, video=video, material=s.material, friction_angle=s.friction_angle,
-                seed=s.seed, centre=disc.centre, radius=disc.radius, colour=colour,
-                opacity=opacity, background=name, video_stride=vc["stride"],
+                position=pos,
+                video=video,
+                material=s.material,
+                friction_angle=s.friction_angle,
+                seed=s.seed,
+                centre=disc.centre,
+                radius=disc.radius,
+                colour=colour,
+                opacity=opacity,
+                background=name,
+                video_stride=vc["stride"],
             )
             schema.write_trajectory(f, s.index, traj)
     os.replace(tmp, path)
@@ -298,7 +313,11 @@ def merge(cfg: dict) -> dict:
         os.replace(tmp, path)
         files[split] = path
     meta_path = out / schema.METADATA_FILE
-    meta = write_metadata(cfg) if files or not meta_path.exists() else json.loads(meta_path.read_text())
+    meta = (
+        write_metadata(cfg)
+        if files or not meta_path.exists()
+        else json.loads(meta_path.read_text())
+    )
     shutil.rmtree(out / PARTS, ignore_errors=True)
     return {"files": {s: str(schema.split_path(out, s)) for s in cfg["splits"]}, "metadata": meta}
 
@@ -314,7 +333,11 @@ def write_metadata(cfg: dict) -> dict:
     with h5py.File(train, "r") as f:
         stats = dataset_statistics(
             (f[name]["position"][()] for name in f),
-            solver.bounds, st["radius"], st["history"], st["first_frame"], st["state_stride"],
+            solver.bounds,
+            st["radius"],
+            st["history"],
+            st["first_frame"],
+            st["state_stride"],
         )
     splits = {}
     for split in cfg["splits"]:
@@ -323,8 +346,9 @@ def write_metadata(cfg: dict) -> dict:
             n = int(f.attrs["n_trajectories"])
         splits[split] = {"file": path.name, "n_trajectories": n, "sha256": file_sha256(path)}
     ident = identity(cfg)
-    dataset_hash = json.dumps({"config": ident, "files": {s: v["sha256"] for s, v in splits.items()}},
-                              sort_keys=True)
+    dataset_hash = json.dumps(
+        {"config": ident, "files": {s: v["sha256"] for s, v in splits.items()}}, sort_keys=True
+    )
     import hashlib
 
     meta = {
@@ -361,11 +385,15 @@ def summary_text(cfg: dict, summary: dict) -> str:
     lines = [f"vdgns data set {cfg['name']!r} in {out}/"]
     if summary.get("shard"):
         i, n = summary["shard"]
-        lines.append(f"  shard {i}/{n}: made {summary['simulated']} trajectories in "
-                     f"{summary['time']:.1f} s; join all shards with `python -m data_gen --preset "
-                     f"{cfg['name']} --merge`")
+        lines.append(
+            f"  shard {i}/{n}: made {summary['simulated']} trajectories in "
+            f"{summary['time']:.1f} s; join all shards with `python -m data_gen --preset "
+            f"{cfg['name']} --merge`"
+        )
         return "\n".join(lines)
-    lines.append(f"  {'split':<6} {'traj':>5} {'particles min/mean/max':>24} {'frames':>7} {'video':>7} {'MB':>7}")
+    lines.append(
+        f"  {'split':<6} {'traj':>5} {'particles min/mean/max':>24} {'frames':>7} {'video':>7} {'MB':>7}"
+    )
     for split in cfg["splits"]:
         path = schema.split_path(out, split)
         with h5py.File(path, "r") as f:
@@ -378,7 +406,9 @@ def summary_text(cfg: dict, summary: dict) -> str:
         )
     n = summary["simulated"]
     if n:
-        solver_substeps = round(cfg["solver"]["frame_dt"] / (cfg["solver"]["dt_factor"] / cfg["solver"]["n_grid"]))
+        solver_substeps = round(
+            cfg["solver"]["frame_dt"] / (cfg["solver"]["dt_factor"] / cfg["solver"]["n_grid"])
+        )
         ps = sum(summary["particles"]) * (cfg["n_frames"] - 1) * solver_substeps
         lines.append(
             f"  made {n} trajectories in {summary['time']:.1f} s "
@@ -387,6 +417,8 @@ def summary_text(cfg: dict, summary: dict) -> str:
         )
     else:
         lines.append("  nothing to do: every split is complete (delete a file to remake it)")
-    lines.append(f"  metadata: {out / schema.METADATA_FILE}; preview: python -m data_gen.preview "
-                 f"{schema.split_path(out, 'train')} --trajectory 0")
+    lines.append(
+        f"  metadata: {out / schema.METADATA_FILE}; preview: python -m data_gen.preview "
+        f"{schema.split_path(out, 'train')} --trajectory 0"
+    )
     return "\n".join(lines)

@@ -12,7 +12,9 @@ trajectory's result does not depend on the rest of the batch. The kernels take
 ``ti.types.ndarray`` arguments and runtime scalars only, so they compile once per process
 whatever the batch size, particle count or configuration.
 
-This module never imports torch.
+Taichi is initialised lazily (:func:`init_taichi`) on the first :func:`simulate` call; worker
+processes should be started with the "spawn" method (or forked before that first call) and
+parallelise over chunks of trajectories. This module never imports torch.
 """
 
 import math
@@ -345,9 +347,7 @@ def _advance_frame(
                 log_sum = ti.log(sig_p[0, 0]) + ti.log(sig_p[1, 1])
                 centre = ti.math.mat2([[0.0, 0.0], [0.0, 0.0]])
                 for d in ti.static(range(2)):
-                    centre[d, d] = (
-                        2.0 * mu0 * ti.log(sig_p[d, d]) + la0 * log_sum
-                    ) / sig_p[d, d]
+                    centre[d, d] = (2.0 * mu0 * ti.log(sig_p[d, d]) + la0 * log_sum) / sig_p[d, d]
                 stress = U @ centre @ V.transpose() @ Fp.transpose()
             F[p] = Fp
             affine = (-dt * p_vol * 4.0 * inv_dx * inv_dx) * stress + p_mass * C[p]
@@ -430,9 +430,7 @@ def simulate(discs: list[Disc], n_frames: int, cfg: MPMConfig) -> list[np.ndarra
     traj = np.repeat(np.arange(n_b, dtype=np.int32), counts)
     # Jp: volume correction (log) for sand, plastic volume ratio for the others
     Jp = np.where(mat == _SAND, 0.0, 1.0).astype(np.float32)
-    alpha = np.repeat(
-        np.array([sand_alpha(d.friction_angle) for d in discs], np.float32), counts
-    )
+    alpha = np.repeat(np.array([sand_alpha(d.friction_angle) for d in discs], np.float32), counts)
     n_node = cfg.n_grid + 1
     grid_v = np.zeros((n_b, n_node, n_node, 2), np.float32)
     grid_m = np.zeros((n_b, n_node, n_node), np.float32)

@@ -59,6 +59,8 @@ def _draw_box(ax: Axes) -> None:
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
+    for spine in ax.spines.values():
+        spine.set_visible(False)
 
 
 def _marker_size(n_particles: int) -> float:
@@ -137,9 +139,13 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m data_gen.preview",
         description="Plot one trajectory of a vdgns split file: positions above its video.",
     )
-    p.add_argument("file", type=Path, help="split HDF5 file written by the generator (train.h5 ...)")
+    p.add_argument(
+        "file", type=Path, help="split HDF5 file written by the generator (train.h5 ...)"
+    )
     p.add_argument("--trajectory", "-k", type=int, required=True, help="trajectory index K")
-    p.add_argument("--out", type=Path, default=None, help="PNG path (default <stem>_traj<K>.png beside FILE)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="PNG path (default <stem>_traj<K>.png beside FILE)"
+    )
     p.add_argument("--frames", type=int, default=6, help="number of time columns (default 6)")
     p.add_argument("--gif", action="store_true", help="also write an animated GIF")
     return p

@@ -207,7 +207,9 @@ def load_backgrounds(
             with Image.open(p) as im:
                 out.append((p.name, _square_rgb(im, size)))
         except OSError as e:
-            raise ValueError(f"background image {p} cannot be read ({e}): replace or remove it") from None
+            raise ValueError(
+                f"background image {p} cannot be read ({e}): replace or remove it"
+            ) from None
     return out
 
 

@@ -76,7 +76,10 @@ def check_image(path: Path, frames: int | None = None) -> None:
 
 def test_main_writes_png_and_gif(split_file: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "preview" / "sand.png"
-    assert main([str(split_file), "--trajectory", "0", "--out", str(out), "--frames", "4", "--gif"]) == 0
+    assert (
+        main([str(split_file), "--trajectory", "0", "--out", str(out), "--frames", "4", "--gif"])
+        == 0
+    )
     printed = capsys.readouterr().out.split()
     assert printed == [str(out), str(out.with_suffix(".gif"))]
     check_image(out)
@@ -112,15 +115,31 @@ def test_subprocess_cli(split_file: Path, tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     out = tmp_path / "cli.png"
     ok = subprocess.run(
-        [sys.executable, "-m", "data_gen.preview", str(split_file), "--trajectory", "1",
-         "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "data_gen.preview",
+            str(split_file),
+            "--trajectory",
+            "1",
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert ok.returncode == 0, ok.stderr
     assert ok.stdout.strip() == str(out)
     check_image(out)
     bad = subprocess.run(
         [sys.executable, "-m", "data_gen.preview", str(split_file), "--trajectory", "5"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert bad.returncode != 0 and "valid range 0..1" in bad.stderr

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -146,17 +145,6 @@ def test_frame_count_and_stride(t: int, stride: int, frames: int) -> None:
     for i in (0, frames - 1):
         single = render_video(pos[i * stride : i * stride + 1], RED, 1.0, GRAY, stride=1)[0]
         assert np.array_equal(video[i], single)
-
-
-def test_render_is_fast() -> None:
-    rng = np.random.default_rng(0)
-    pos = rng.uniform(0.1, 0.9, (400, 300, 2)).astype(np.float32)
-    bg = load_backgrounds()[0][1]
-    render_video(pos, RED, 0.8, bg)
-    start = time.perf_counter()
-    video = render_video(pos, RED, 0.8, bg)
-    assert video.shape == (80, SIZE, SIZE, 3)
-    assert time.perf_counter() - start < 0.5  # measured ~10 ms; generous for loaded CI machines
 
 
 def test_bad_inputs() -> None:

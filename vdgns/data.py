@@ -115,7 +115,9 @@ class StateDataset(Dataset):
         """A random class-matched video trajectory for every state index in ``states``."""
         traj = states // len(self.frames)
         u = rng.random(len(states))
-        return np.array([self.candidates[k][int(x * len(self.candidates[k]))] for k, x in zip(traj, u)])
+        return np.array(
+            [self.candidates[k][int(x * len(self.candidates[k]))] for k, x in zip(traj, u)]
+        )
 
     @property
     def file(self) -> h5py.File:
@@ -159,10 +161,23 @@ class PairedSampler(DistributedSampler):
     Lightning calls ``set_epoch`` on it (and does not wrap it again).
     """
 
-    def __init__(self, dataset: StateDataset, shuffle: bool = True, seed: int = 0,
-                 num_replicas: int = 1, rank: int = 0, drop_last: bool = False) -> None:
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle,
-                         seed=seed, drop_last=drop_last)
+    def __init__(
+        self,
+        dataset: StateDataset,
+        shuffle: bool = True,
+        seed: int = 0,
+        num_replicas: int = 1,
+        rank: int = 0,
+        drop_last: bool = False,
+    ) -> None:
+        super().__init__(
+            dataset,
+            num_replicas=num_replicas,
+            rank=rank,
+            shuffle=shuffle,
+            seed=seed,
+            drop_last=drop_last,
+        )
 
     def codes(self) -> np.ndarray:
         ds: StateDataset = self.dataset
@@ -269,8 +284,9 @@ class VideoStateDataModule(L.LightningDataModule):
                     f"{schema.REGENERATE}"
                 )
             h = self.hparams
-            self.datasets[key] = StateDataset(path, h.history, h.first_frame, h.video_frames,
-                                              h.pairing, state_stride)
+            self.datasets[key] = StateDataset(
+                path, h.history, h.first_frame, h.video_frames, h.pairing, state_stride
+            )
         return self.datasets[key]
 
     def setup(self, stage: str | None = None) -> None:
@@ -284,16 +300,27 @@ class VideoStateDataModule(L.LightningDataModule):
         world, rank = 1, 0
         if self.trainer is not None:
             world, rank = self.trainer.world_size, self.trainer.global_rank
-        sampler = PairedSampler(ds, shuffle=shuffle, seed=self.hparams.seed, num_replicas=world, rank=rank)
+        sampler = PairedSampler(
+            ds, shuffle=shuffle, seed=self.hparams.seed, num_replicas=world, rank=rank
+        )
         nw = self.hparams.num_workers
-        return DataLoader(ds, batch_size=self.hparams.batch_size, sampler=sampler, collate_fn=collate,
-                          num_workers=nw, persistent_workers=nw > 0, pin_memory=False)
+        return DataLoader(
+            ds,
+            batch_size=self.hparams.batch_size,
+            sampler=sampler,
+            collate_fn=collate,
+            num_workers=nw,
+            persistent_workers=nw > 0,
+            pin_memory=False,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.dataset("train"), shuffle=True)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.hparams.val_split, self.hparams.val_state_stride), shuffle=False)
+        return self._loader(
+            self.dataset(self.hparams.val_split, self.hparams.val_state_stride), shuffle=False
+        )
 
     def test_dataloader(self) -> DataLoader:
         return self._loader(self.dataset("test"), shuffle=False)
@@ -305,15 +332,28 @@ class VideoStateDataModule(L.LightningDataModule):
             self._stats_device[key] = self.stats.to(device)
         return self._stats_device[key]
 
-    def make_batch(self, raw: dict, noise: NoiseConfig | None = None,
-                   generator: torch.Generator | None = None) -> Batch:
+    def make_batch(
+        self, raw: dict, noise: NoiseConfig | None = None, generator: torch.Generator | None = None
+    ) -> Batch:
         """Graph features (with ``noise`` if given) of a collated batch, on its device."""
         stats = self.stats_on(raw["window"].device)
-        graph = build_graph(raw["window"], raw["batch"], stats, target=raw["target"], noise=noise,
-                            generator=generator)
-        return Batch(graph=graph, video=raw["video"], material=raw["material"],
-                     video_material=raw["video_material"], trajectory=raw["trajectory"],
-                     video_trajectory=raw["video_trajectory"], frame=raw["frame"])
+        graph = build_graph(
+            raw["window"],
+            raw["batch"],
+            stats,
+            target=raw["target"],
+            noise=noise,
+            generator=generator,
+        )
+        return Batch(
+            graph=graph,
+            video=raw["video"],
+            material=raw["material"],
+            video_material=raw["video_material"],
+            trajectory=raw["trajectory"],
+            video_trajectory=raw["video_trajectory"],
+            frame=raw["frame"],
+        )
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> Batch:
         training = self.trainer is not None and self.trainer.training

@@ -34,15 +34,33 @@ class Stats:
 
     @classmethod
     def from_metadata(cls, meta: dict, radius: float | None = None) -> Stats:
-        t = {k: torch.tensor(meta[k], dtype=torch.float32) for k in cls.__dataclass_fields__ if k in meta}
+        t = {
+            k: torch.tensor(meta[k], dtype=torch.float32)
+            for k in cls.__dataclass_fields__
+            if k in meta
+        }
         return cls(
-            **{k: t[k] for k in ("vel_mean", "vel_std", "acc_mean", "acc_std", "edge_mean",
-                                 "edge_std", "wall_mean", "wall_std", "bounds")},
+            **{
+                k: t[k]
+                for k in (
+                    "vel_mean",
+                    "vel_std",
+                    "acc_mean",
+                    "acc_std",
+                    "edge_mean",
+                    "edge_std",
+                    "wall_mean",
+                    "wall_std",
+                    "bounds",
+                )
+            },
             radius=float(meta["default_connectivity_radius"] if radius is None else radius),
         )
 
     def to(self, device) -> Stats:
-        return Stats(**{k: v.to(device) if isinstance(v, Tensor) else v for k, v in vars(self).items()})
+        return Stats(
+            **{k: v.to(device) if isinstance(v, Tensor) else v for k, v in vars(self).items()}
+        )
 
     def normalise_acc(self, acc: Tensor) -> Tensor:
         return (acc - self.acc_mean) / self.acc_std
@@ -67,12 +85,19 @@ class NoiseConfig:
 
     def __post_init__(self) -> None:
         if self.kind not in ("gaussian", "random_walk", "none"):
-            raise ValueError(f"noise.kind={self.kind!r}: choose 'gaussian', 'random_walk' or 'none'")
+            raise ValueError(
+                f"noise.kind={self.kind!r}: choose 'gaussian', 'random_walk' or 'none'"
+            )
 
     def scaled(self, fraction: float) -> NoiseConfig:
         """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
-        return NoiseConfig(self.kind, self.edge_std * fraction, self.velocity_std * fraction,
-                           self.wall_std * fraction, self.random_walk_std * fraction)
+        return NoiseConfig(
+            self.kind,
+            self.edge_std * fraction,
+            self.velocity_std * fraction,
+            self.wall_std * fraction,
+            self.random_walk_std * fraction,
+        )
 
 
 @dataclass
@@ -96,7 +121,12 @@ def velocities(window: Tensor) -> Tensor:
 def wall_distances(pos: Tensor, bounds: Tensor, radius: float) -> Tensor:
     """(N, 4) distances to the left, right, bottom, top walls, clipped to [-R, R]."""
     d = torch.stack(
-        [pos[:, 0] - bounds[0, 0], bounds[0, 1] - pos[:, 0], pos[:, 1] - bounds[1, 0], bounds[1, 1] - pos[:, 1]],
+        [
+            pos[:, 0] - bounds[0, 0],
+            bounds[0, 1] - pos[:, 0],
+            pos[:, 1] - bounds[1, 0],
+            bounds[1, 1] - pos[:, 1],
+        ],
         dim=1,
     )
     return d.clamp(-radius, radius)
@@ -145,10 +175,21 @@ def build_graph(
     if noise is not None and noise.kind == "gaussian" and noise.edge_std > 0:
         edge_attr = edge_attr + randn_like(edge_attr) * noise.edge_std
     x = torch.cat(
-        [((vel - stats.vel_mean) / stats.vel_std).flatten(1), (wall - stats.wall_mean) / stats.wall_std], dim=1
+        [
+            ((vel - stats.vel_mean) / stats.vel_std).flatten(1),
+            (wall - stats.wall_mean) / stats.wall_std,
+        ],
+        dim=1,
     )
-    return Graph(x=x, edge_index=edge_index, edge_attr=edge_attr, batch=batch, position=pos,
-                 velocity=vel[:, 0], target=target)
+    return Graph(
+        x=x,
+        edge_index=edge_index,
+        edge_attr=edge_attr,
+        batch=batch,
+        position=pos,
+        velocity=vel[:, 0],
+        target=target,
+    )
 
 
 def node_feature_size(history: int) -> int:

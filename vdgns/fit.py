@@ -43,7 +43,9 @@ def _pop_choice(argv: list[str], flag: str, choices, default: str) -> tuple[str,
             else:
                 value, i = a.split("=", 1)[1], i + 1
             if value not in choices:
-                raise UsageError(f"{flag} {value!r} is not known: choose one of {', '.join(choices)}")
+                raise UsageError(
+                    f"{flag} {value!r} is not known: choose one of {', '.join(choices)}"
+                )
             continue
         rest.append(a)
         i += 1
@@ -69,21 +71,41 @@ def build_cli(model: str, preset: str, args: list[str]):
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_class_arguments(MLflowConfig, "mlflow")
             parser.add_argument(
-                "--resume", type=str | None, default=None,
+                "--resume",
+                type=str | None,
+                default=None,
                 help="continue a killed run from its last checkpoint, in the same MLflow run: 'last' "
-                     "(the latest run of this model in the experiment) or an MLflow run id",
+                "(the latest run of this model in the experiment) or an MLflow run id",
             )
-            parser.add_argument("--checkpoint_dir", type=str, default="checkpoints",
-                                help="checkpoints go to <checkpoint_dir>/<experiment id>/<run id>/")
-            parser.add_argument("--evaluate", type=bool, default=True,
-                                help="run the evaluation callbacks on the test split at the end")
+            parser.add_argument(
+                "--checkpoint_dir",
+                type=str,
+                default="checkpoints",
+                help="checkpoints go to <checkpoint_dir>/<experiment id>/<run id>/",
+            )
+            parser.add_argument(
+                "--evaluate",
+                type=bool,
+                default=True,
+                help="run the evaluation callbacks on the test split at the end",
+            )
             parser.link_arguments("data.history", "model.history")
 
-    description = (f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (__doc__ or ""))
+    description = f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (
+        __doc__ or ""
+    )
     return CLI(
-        MODELS[model], VideoStateDataModule, args=args, run=False, save_config_callback=None,
-        seed_everything_default=0, auto_configure_optimizers=False,
-        parser_kwargs={"default_config_files": config_files(model, preset), "description": description},
+        MODELS[model],
+        VideoStateDataModule,
+        args=args,
+        run=False,
+        save_config_callback=None,
+        seed_everything_default=0,
+        auto_configure_optimizers=False,
+        parser_kwargs={
+            "default_config_files": config_files(model, preset),
+            "description": description,
+        },
     )
 
 
@@ -99,7 +121,6 @@ def main(argv: list[str] | None = None) -> str | None:
 
 
 def run(cli, model_name: str, preset: str) -> str | None:
-    import mlflow
     from lightning.fabric.utilities.rank_zero import rank_zero_only
     from lightning.pytorch.loggers import MLFlowLogger
 
@@ -117,8 +138,11 @@ def run(cli, model_name: str, preset: str) -> str | None:
     run_id = ckpt_path = None
     ckpt_root = Path(cfg.checkpoint_dir)
     if cfg.resume:
-        previous = (tracking.latest_run(uri, cfg.mlflow.experiment, model_name) if cfg.resume == "last"
-                    else tracking.get_run(uri, cfg.resume))
+        previous = (
+            tracking.latest_run(uri, cfg.mlflow.experiment, model_name)
+            if cfg.resume == "last"
+            else tracking.get_run(uri, cfg.resume)
+        )
         if previous is None:
             raise tracking.TrackingError(
                 f"--resume last: no {model_name} run in experiment {cfg.mlflow.experiment!r} of {uri}; "
@@ -132,19 +156,31 @@ def run(cli, model_name: str, preset: str) -> str | None:
         run_id = previous.info.run_id
         ckpt_path = ckpt_root / previous.info.experiment_id / run_id / "last.ckpt"
         if not ckpt_path.exists():
-            raise UsageError(f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
-                             f"with another --checkpoint_dir?)")
+            raise UsageError(
+                f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
+                f"with another --checkpoint_dir?)"
+            )
 
     meta = dm.metadata
     seed = cfg.seed_everything
     tags = {
-        "model": model_name, "preset": str(meta.get("preset", preset)), "dataset": str(dm.root),
-        "dataset_hash": str(meta.get("dataset_hash")), "seed": str(seed), "code_version": code_version(),
+        "model": model_name,
+        "preset": str(meta.get("preset", preset)),
+        "dataset": str(dm.root),
+        "dataset_hash": str(meta.get("dataset_hash")),
+        "seed": str(seed),
+        "code_version": code_version(),
         **cfg.mlflow.tags,
     }
     run_name = cfg.mlflow.run_name or f"{model_name}-{tags['preset']}-s{seed}"
-    logger = MLFlowLogger(experiment_name=cfg.mlflow.experiment, run_name=run_name, tracking_uri=uri,
-                          tags=tags, log_model=False, run_id=run_id)
+    logger = MLFlowLogger(
+        experiment_name=cfg.mlflow.experiment,
+        run_name=run_name,
+        tracking_uri=uri,
+        tags=tags,
+        log_model=False,
+        run_id=run_id,
+    )
     trainer.loggers = [logger]
     trainer.strategy.checkpoint_io = AtomicCheckpointIO()
     if rank0:
@@ -153,8 +189,11 @@ def run(cli, model_name: str, preset: str) -> str | None:
         for cb in trainer.checkpoint_callbacks:
             cb.dirpath = str(ckpt_dir)
         if cfg.resume is None:
-            params = {k: v for k, v in _flatten(cli.parser.dump(cfg, format="json")).items()
-                      if not k.startswith(("trainer.callbacks", "config"))}
+            params = {
+                k: v
+                for k, v in _flatten(cli.parser.dump(cfg, format="json")).items()
+                if not k.startswith(("trainer.callbacks", "config"))
+            }
             logger.log_hyperparams(params)
             with tempfile.TemporaryDirectory() as tmp:
                 (Path(tmp) / "config.yaml").write_text(cli.parser.dump(cfg, skip_none=False))
@@ -165,7 +204,9 @@ def run(cli, model_name: str, preset: str) -> str | None:
     if not rank0:
         return None
     if trainer.interrupted:
-        print(f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`")
+        print(
+            f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`"
+        )
         return run_id
     _log_model(uri, run_id, model, trainer)
     exp = logger.experiment_id
@@ -201,7 +242,9 @@ def _flatten(text: str) -> dict[str, str]:
             for k, v in node.items():
                 walk(v, f"{prefix}{k}.")
         else:
-            out[prefix.rstrip(".")] = json.dumps(node) if isinstance(node, (list, dict)) else str(node)
+            out[prefix.rstrip(".")] = (
+                json.dumps(node) if isinstance(node, (list, dict)) else str(node)
+            )
 
     walk(json.loads(text))
     return out

@@ -13,7 +13,8 @@ One function per quantity of the paper's Table 1 and Figure 1 (see ``docs`` / RE
 Conventions: spreads are sample standard deviations (``ddof=1``) and 95 % confidence intervals
 of the mean (Student t, half-width), never the variance (the authors' "+-" was a variance).
 A diverged rollout (NaN/inf positions) never raises: its Wasserstein distance is ``inf`` and the
-aggregators leave it out and count it. Only numpy, scipy, scikit-learn and POT are imported.
+aggregators leave it out and count it. Only numpy, scipy, scikit-learn and POT are used; POT
+(which itself imports torch when installed) is imported only when an exact EMD is needed.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import ot
 from scipy import stats
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
@@ -87,7 +87,7 @@ def _ordered(names: Sequence[str]) -> list[str]:
 
 
 def ci95_halfwidth(std: np.ndarray | float, n: int) -> np.ndarray | float:
-    """Half-width of the 95 % confidence interval of a mean of ``n`` samples with sample std ``std``.
+    """Half-width of the 95 % confidence interval of a mean of ``n`` samples with std ``std``.
 
     Student t: ``t_{0.975, n-1} * std / sqrt(n)``; NaN when ``n < 2``.
     """
@@ -302,6 +302,8 @@ def wasserstein(x: np.ndarray, y: np.ndarray, method: str = "auto") -> float:
             raise ValueError(f"method='assignment' needs equal sizes, got {len(x)} and {len(y)}")
         rows, cols = linear_sum_assignment(cost)
         return float(cost[rows, cols].mean())
+    import ot  # lazily: POT imports torch (slow) when it is installed; assignment never needs it
+
     a = np.full(len(x), 1.0 / len(x))
     b = np.full(len(y), 1.0 / len(y))
     return float(ot.emd2(a, b, cost, numItermax=max(100_000, 50 * len(x) * len(y))))

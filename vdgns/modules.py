@@ -88,7 +88,17 @@ class Simulator(L.LightningModule):
             raise ValueError(f"model.loss={loss!r}: choose one of {LOSSES}")
         gns = gns if isinstance(gns, GNSConfig) else GNSConfig(**gns)
         self.save_hyperparameters(logger=False)
-        self.gns = GNS(node_in=node_feature_size(history) + encoding_dim, edge_in=3, **asdict(gns))
+        self.gns = GNS(
+            node_in=node_feature_size(history) + encoding_dim,
+            edge_in=3,
+            latent=gns.latent_size,
+            hidden=gns.hidden_size,
+            n_hidden=gns.hidden_layers,
+            message_passing_steps=gns.message_passing_steps,
+            activation=gns.activation,
+            layer_norm=gns.layer_norm,
+            residual=gns.residual,
+        )
         # normalisation statistics travel with the weights, so a checkpoint or an MLflow model
         # simulates without its data set; filled from the data module at the first fit/test
         for name, shape in (("vel", 2), ("acc", 2), ("edge", 3), ("wall", 4)):
@@ -112,8 +122,13 @@ class Simulator(L.LightningModule):
     @property
     def stats(self) -> Stats:
         return Stats(
-            **{f"{n}_{s}": getattr(self, f"{n}_{s}") for n in ("vel", "acc", "edge", "wall") for s in ("mean", "std")},
-            bounds=self.bounds, radius=float(self.radius),
+            **{
+                f"{n}_{s}": getattr(self, f"{n}_{s}")
+                for n in ("vel", "acc", "edge", "wall")
+                for s in ("mean", "std")
+            },
+            bounds=self.bounds,
+            radius=float(self.radius),
         )
 
     def setup(self, stage: str) -> None:
@@ -150,7 +165,9 @@ class Simulator(L.LightningModule):
         else:
             loss = F.mse_loss(stats.denormalise_acc(pred), target)
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
-        per_state = torch.zeros(batch.num_states, device=err.device).index_add_(0, batch.graph.batch, err)
+        per_state = torch.zeros(batch.num_states, device=err.device).index_add_(
+            0, batch.graph.batch, err
+        )
         counts = torch.bincount(batch.graph.batch, minlength=batch.num_states).clamp(min=1)
         return loss, per_state / counts
 
@@ -161,7 +178,13 @@ class Simulator(L.LightningModule):
 
     def _eval_step(self, batch, prefix: str, metrics: nn.ModuleDict) -> Tensor:
         loss, mse = self.model_step(batch)
-        self.log(f"{prefix}/loss", loss, prog_bar=prefix == "val", batch_size=batch.num_states, sync_dist=True)
+        self.log(
+            f"{prefix}/loss",
+            loss,
+            prog_bar=prefix == "val",
+            batch_size=batch.num_states,
+            sync_dist=True,
+        )
         self.log(f"{prefix}/one_step_mse", mse.mean(), batch_size=batch.num_states, sync_dist=True)
         for i, m in enumerate(MATERIALS):
             sel = batch.material == i
@@ -213,7 +236,11 @@ class VDGNS(Simulator):
         lr_decay: float = 0.95,
     ) -> None:
         super().__init__(gns, encoding_dim, history, loss, lr, lr_decay)
-        ve = video_encoder if isinstance(video_encoder, VideoEncoderConfig) else VideoEncoderConfig(**video_encoder)
+        ve = (
+            video_encoder
+            if isinstance(video_encoder, VideoEncoderConfig)
+            else VideoEncoderConfig(**video_encoder)
+        )
         self.save_hyperparameters(logger=False)
         self.video_encoder = VideoEncoder(encoding_dim=encoding_dim, **asdict(ve))
 

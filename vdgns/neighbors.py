@@ -34,6 +34,7 @@ _SLACK = 1e-5
 _MAX_CANDIDATES = 1 << 23
 
 
+@torch.no_grad()
 def radius_graph(
     pos: Tensor,
     r: float,
@@ -251,8 +252,8 @@ def _cells(
             c = count[lo:hi]
             receivers = torch.repeat_interleave(particles[lo:hi], c)
             # Rank of every pair inside its receiver's range: 0, 1, ..., count - 1.
-            first = torch.cumsum(c, dim=0) - c
-            rank = torch.arange(receivers.numel(), device=device) - torch.repeat_interleave(first, c)
+            first = (torch.cumsum(c, dim=0) - c)[receivers - lo]
+            rank = torch.arange(receivers.numel(), device=device) - first
             senders = order[start[receivers] + rank]
             receivers, senders = _keep(pos, r, loop, receivers, senders)
             pair_keys.append(receivers * n + senders)

@@ -34,7 +34,9 @@ SPLITS: tuple[str, ...] = ("train", "test", "sweep")
 METADATA_FILE = "metadata.json"
 VIDEO_SIZE = 64
 
-REGENERATE = "regenerate it with `make data PRESET=<preset>` (or `python -m data_gen --preset <preset>`)"
+REGENERATE = (
+    "regenerate it with `make data PRESET=<preset>` (or `python -m data_gen --preset <preset>`)"
+)
 
 
 class SchemaError(ValueError):
@@ -176,13 +178,19 @@ def validate(path: str | os.PathLike, min_frames: int = 2) -> SplitInfo:
             g = f[name]
             for key in ("position", "particle_type", "video"):
                 if key not in g:
-                    raise SchemaError(f"{path}: trajectory {name} has no dataset '{key}': {REGENERATE}")
+                    raise SchemaError(
+                        f"{path}: trajectory {name} has no dataset '{key}': {REGENERATE}"
+                    )
             pos, vid = g["position"], g["video"]
             if pos.ndim != 3 or pos.shape[2] != 2 or pos.dtype != np.float32:
                 raise SchemaError(
                     f"{path}: {name}/position has shape {pos.shape} {pos.dtype}, expected (T, N, 2) float32: {REGENERATE}"
                 )
-            if vid.ndim != 4 or vid.shape[1:] != (VIDEO_SIZE, VIDEO_SIZE, 3) or vid.dtype != np.uint8:
+            if (
+                vid.ndim != 4
+                or vid.shape[1:] != (VIDEO_SIZE, VIDEO_SIZE, 3)
+                or vid.dtype != np.uint8
+            ):
                 raise SchemaError(
                     f"{path}: {name}/video has shape {vid.shape} {vid.dtype}, "
                     f"expected (F, {VIDEO_SIZE}, {VIDEO_SIZE}, 3) uint8: {REGENERATE}"
@@ -219,7 +227,9 @@ def load_metadata(root: str | os.PathLike) -> dict:
     """Read ``root/metadata.json`` with a clear error when it is missing or of another schema."""
     path = Path(root) / METADATA_FILE
     if not Path(root).is_dir():
-        raise SchemaError(f"data folder {root} does not exist: {REGENERATE}, or pass the right --data.root")
+        raise SchemaError(
+            f"data folder {root} does not exist: {REGENERATE}, or pass the right --data.root"
+        )
     if not path.exists():
         raise SchemaError(f"{path} is missing: {REGENERATE}")
     try:

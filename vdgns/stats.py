@@ -70,14 +70,15 @@ def dataset_statistics(
 ) -> dict:
     """Mean and std of velocities, accelerations, edge attributes and wall distances.
 
-    Velocities and wall distances cover every input frame of the training states (frames
-    ``first_frame - history .. T - 2``), accelerations every target (``first_frame .. T - 2``),
-    edges every ``state_stride``-th state.
+    The states are those the data module trains on: current frame t from ``first_frame + history``
+    (the whole input window after the excluded first second) to T - 2. Velocities cover every
+    input velocity of those states, accelerations and wall distances every state, edges every
+    ``state_stride``-th state.
     """
     vel, acc, edge, wall = _Moments(), _Moments(), _Moments(), _Moments()
     for pos in trajectories:
         pos = np.asarray(pos, np.float64)
-        t0 = max(first_frame, history)
+        t0 = first_frame + history
         v = pos[1:] - pos[:-1]  # v[t-1] = x_t - x_{t-1}
         vel.add(v[t0 - history : -1])
         acc.add(pos[t0 + 1 :] - 2 * pos[t0:-1] + pos[t0 - 1 : -2])

@@ -92,7 +92,9 @@ def latest_run(uri: str, experiment: str, model: str | None = None, finished_onl
     if finished_only:
         filters.append("attributes.status = 'FINISHED'")
     runs = client.search_runs(
-        [exp.experiment_id], filter_string=" and ".join(filters), order_by=["attributes.start_time DESC"],
+        [exp.experiment_id],
+        filter_string=" and ".join(filters),
+        order_by=["attributes.start_time DESC"],
         max_results=1,
     )
     return runs[0] if runs else None

@@ -13,12 +13,19 @@ REPO = Path(__file__).resolve().parents[1]
 def code_version() -> str:
     try:
         commit = subprocess.run(
-            ["git", "rev-parse", "--short=12", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5
+            ["git", "rev-parse", "--short=12", "HEAD"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=5,
         )
         if commit.returncode == 0:
             dirty = subprocess.run(
                 ["git", "status", "--porcelain", "--untracked-files=no"],
-                cwd=REPO, capture_output=True, text=True, timeout=5,
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=5,
             ).stdout.strip()
             return commit.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):

@@ -8,7 +8,7 @@ materials: [water, snow, sand, elastic]
 solver:                  # 2-D MLS-MPM (data_gen/mpm.py), taichi_elements constitutive models
   n_grid: 16             # dx = 1/16: about 50-300 particles per disc (mean ~120), see README
   padding: 1             # walls one cell from each side of the unit box
-  E: 1.0e6
+  E: 1.0e+6
   nu: 0.2
   density: 1000.0
   dt_factor: 0.02        # substep dt = 0.02 dx

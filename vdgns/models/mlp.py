@@ -21,7 +21,9 @@ def make_activation(name: str) -> nn.Module:
     try:
         return ACTIVATIONS[name]()
     except KeyError:
-        raise ValueError(f"unknown activation {name!r}; choose one of {list(ACTIVATIONS)}") from None
+        raise ValueError(
+            f"unknown activation {name!r}; choose one of {list(ACTIVATIONS)}"
+        ) from None
 
 
 class MLP(nn.Module):
@@ -62,6 +64,7 @@ class MLP(nn.Module):
         activate_output: bool = False,
     ) -> None:
         super().__init__()
+        make_activation(activation)  # fail early on an unknown name
         if isinstance(hidden, int):
             if n_hidden < 0:
                 raise ValueError(f"n_hidden must be >= 0, got {n_hidden}")

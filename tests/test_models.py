@@ -1,0 +1,340 @@
+"""The networks: Table 2 sizes, message passing, residual variants, video encoder, integrator."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from vdgns.models import GNS, MLP, InteractionNetwork, VideoEncoder, semi_implicit_euler
+
+
+def _sizes(mlp: MLP) -> list[tuple[int, int]]:
+    return [(lin.in_features, lin.out_features) for lin in mlp.linears]
+
+
+def _graph(n: int = 7, node_in: int = 14, edge_in: int = 3, seed: int = 0):
+    """A small random directed graph with self-loops, some nodes without incoming edges."""
+    gen = torch.Generator().manual_seed(seed)
+    senders = torch.randint(0, n, (3 * n,), generator=gen)
+    receivers = torch.randint(0, n - 2, (3 * n,), generator=gen)  # last two nodes: no inbox
+    edge_index = torch.cat([torch.stack([senders, receivers]), torch.arange(n).repeat(2, 1)], 1)
+    x = torch.randn(n, node_in, generator=gen)
+    edge_attr = torch.randn(edge_index.shape[1], edge_in, generator=gen)
+    return x, edge_index, edge_attr
+
+
+# --- MLP -----------------------------------------------------------------------------------
+
+
+def test_mlp_layout_and_activation_placement() -> None:
+    mlp = MLP(10, 48, 48)
+    assert [type(m) for m in mlp.layers] == [nn.Linear, nn.Tanh, nn.Linear]  # linear output
+    assert repr(mlp) == "MLP(10; 48; 48, tanh)"
+    deep = MLP(5, 16, 3, n_hidden=3, activation="relu", layer_norm=True)
+    assert _sizes(deep) == [(5, 16), (16, 16), (16, 16), (16, 3)]
+    assert (
+        isinstance(deep.layers[-1], nn.LayerNorm)
+        and sum(isinstance(m, nn.ReLU) for m in deep.layers) == 3
+    )
+    frame = MLP(12, [8, 6], 4, activate_output=True)
+    assert _sizes(frame) == [(12, 8), (8, 6), (6, 4)]
+    assert isinstance(frame.layers[-1], nn.Tanh)
+    assert _sizes(MLP(4, [], 2)) == [(4, 2)]
+    for name, cls in [("silu", nn.SiLU), ("gelu", nn.GELU)]:
+        assert isinstance(MLP(2, 3, 1, activation=name).layers[1], cls)
+    with pytest.raises(ValueError, match="unknown activation"):
+        MLP(2, 3, 1, activation="sigmoid")
+
+
+# --- GNS: architecture ---------------------------------------------------------------------
+
+
+def test_gns_defaults_are_table_2() -> None:
+    model = GNS()
+    assert _sizes(model.node_encoder) == [(14, 48), (48, 48)]
+    assert _sizes(model.edge_encoder) == [(3, 48), (48, 48)]
+    assert len(model.processor) == 3
+    for block in model.processor:
+        assert isinstance(block, InteractionNetwork) and block.aggr == "add"
+        assert _sizes(block.edge_mlp) == [(144, 48), (48, 48)]
+        assert _sizes(block.node_mlp) == [(96, 48), (48, 48)]
+    assert _sizes(model.decoder) == [(48, 48), (48, 2)]
+    tanhs = [m for m in model.modules() if isinstance(m, nn.Tanh)]
+    assert len(tanhs) == 2 + 2 * 3 + 1  # one per MLP, after its single hidden layer
+    assert not any(isinstance(m, nn.LayerNorm) for m in model.modules())
+    assert model.residual == "processor"
+    text = repr(model)
+    assert "MLP(14; 48; 48, tanh)" in text and "3 x InteractionNetwork" in text
+    assert "MLP(144; 48; 48, tanh)" in text and "MLP(48; 48; 2, tanh)" in text
+    # The paper's own count (velocities + P only) gives its MLP(10; 48; 48).
+    assert _sizes(GNS(node_in=10).node_encoder) == [(10, 48), (48, 48)]
+
+
+def test_gns_configurable() -> None:
+    model = GNS(
+        node_in=6,
+        edge_in=2,
+        out_features=3,
+        latent=16,
+        hidden=8,
+        n_hidden=2,
+        message_passing_steps=5,
+        activation="gelu",
+    )
+    assert _sizes(model.node_encoder) == [(6, 8), (8, 8), (8, 16)]
+    assert len(model.processor) == 5
+    assert _sizes(model.processor[0].edge_mlp) == [(48, 8), (8, 8), (8, 16)]
+    assert _sizes(model.decoder) == [(16, 8), (8, 8), (8, 3)]
+    assert any(isinstance(m, nn.GELU) for m in model.modules())
+    x, edge_index, edge_attr = _graph(node_in=6, edge_in=2)
+    assert model(x, edge_index, edge_attr).shape == (7, 3)
+    with pytest.raises(ValueError, match="residual"):
+        GNS(residual="dense")
+
+
+def test_block_weights_unshared() -> None:
+    model = GNS()
+    pointers = [p.data_ptr() for block in model.processor for p in block.parameters()]
+    assert len(set(pointers)) == len(pointers)
+    w = [block.edge_mlp.linears[0].weight for block in model.processor]
+    assert not torch.equal(w[0], w[1]) and not torch.equal(w[1], w[2])
+
+
+def test_layer_norm_when_asked() -> None:
+    model = GNS(layer_norm=True)
+    for mlp in [model.node_encoder, model.edge_encoder]:
+        assert mlp.layer_norm is not None and mlp.layer_norm.normalized_shape == (48,)
+    for block in model.processor:
+        assert block.edge_mlp.layer_norm is not None and block.node_mlp.layer_norm is not None
+    assert model.decoder.layer_norm is None
+    assert sum(isinstance(m, nn.LayerNorm) for m in model.modules()) == 2 + 2 * 3
+    encoded = model.node_encoder(torch.randn(5, 14))
+    assert torch.allclose(encoded.mean(-1), torch.zeros(5), atol=1e-5)
+
+
+# --- GNS: behaviour ------------------------------------------------------------------------
+
+
+def _reference_block(block: InteractionNetwork, x, edge_index, edge_attr):
+    """Plain-torch interaction network: gather, edge MLP, index_add at receivers, node MLP."""
+    senders, receivers = edge_index
+    edge_new = block.edge_mlp(torch.cat([edge_attr, x[senders], x[receivers]], dim=1))
+    inbox = torch.zeros(x.shape[0], edge_new.shape[1]).index_add_(0, receivers, edge_new)
+    node_new = block.node_mlp(torch.cat([x, inbox], dim=1))
+    if block.residual:
+        return x + node_new, edge_attr + edge_new
+    return node_new, edge_new
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_message_passing_matches_index_add(residual: bool) -> None:
+    torch.manual_seed(0)
+    block = InteractionNetwork(latent=4, hidden=5, residual=residual)
+    x = torch.randn(4, 4)
+    # 0 -> 1, 2 -> 1, 1 -> 0, 3 -> 3: node 2 receives nothing, node 1 two messages.
+    edge_index = torch.tensor([[0, 2, 1, 3], [1, 1, 0, 3]])
+    edge_attr = torch.randn(4, 4)
+    node, edge = block(x, edge_index, edge_attr)
+    ref_node, ref_edge = _reference_block(block, x, edge_index, edge_attr)
+    torch.testing.assert_close(node, ref_node)
+    torch.testing.assert_close(edge, ref_edge)
+    # Sum at the receiver, sender first: edge 0's latent is phi_e([e_0, x_0, x_1]).
+    torch.testing.assert_close(
+        edge[0] - (edge_attr[0] if residual else 0),
+        block.edge_mlp(torch.cat([edge_attr[0], x[0], x[1]])),
+    )
+    # A node without incoming edges sees a zero aggregate.
+    no_inbox = block.node_mlp(torch.cat([x[2], torch.zeros(4)]))
+    torch.testing.assert_close(node[2] - (x[2] if residual else 0), no_inbox)
+
+
+def _reference_gns(model: GNS, x, edge_index, edge_attr):
+    node, edge = model.node_encoder(x), model.edge_encoder(edge_attr)
+    encoded = node
+    for block in model.processor:
+        node, edge = _reference_block(block, node, edge_index, edge)
+    if model.residual == "processor":
+        node = node + encoded
+    return model.decoder(node)
+
+
+def test_residual_variants_differ_and_match_reference() -> None:
+    x, edge_index, edge_attr = _graph()
+    torch.manual_seed(0)
+    state = GNS().state_dict()
+    outputs = {}
+    for residual in ["processor", "block", "none"]:
+        model = GNS(residual=residual)
+        model.load_state_dict(state)  # the variants share parameter names and shapes
+        out = model(x, edge_index, edge_attr)
+        assert out.shape == (7, 2) and torch.isfinite(out).all()
+        torch.testing.assert_close(out, _reference_gns(model, x, edge_index, edge_attr))
+        outputs[residual] = out
+    assert not torch.allclose(outputs["processor"], outputs["block"])
+    assert not torch.allclose(outputs["processor"], outputs["none"])
+    assert not torch.allclose(outputs["block"], outputs["none"])
+
+
+@pytest.mark.parametrize("residual", ["processor", "block", "none"])
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_gradient_reaches_every_parameter(residual: str, layer_norm: bool) -> None:
+    model = GNS(residual=residual, layer_norm=layer_norm)
+    x, edge_index, edge_attr = _graph()
+    model(x, edge_index, edge_attr).square().sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_permutation_equivariance() -> None:
+    model = GNS(residual="block", layer_norm=True)
+    x, edge_index, edge_attr = _graph(n=9, seed=3)
+    out = model(x, edge_index, edge_attr)
+    perm = torch.randperm(9, generator=torch.Generator().manual_seed(1))
+    inverse = torch.argsort(perm)  # new index of old node k is inverse[k]
+    edge_perm = torch.randperm(edge_index.shape[1], generator=torch.Generator().manual_seed(2))
+    out_perm = model(x[perm], inverse[edge_index][:, edge_perm], edge_attr[edge_perm])
+    torch.testing.assert_close(out_perm, out[perm], atol=1e-5, rtol=1e-5)
+
+
+def test_gns_input_errors() -> None:
+    model = GNS()
+    x, edge_index, edge_attr = _graph()
+    with pytest.raises(ValueError, match="swapped"):
+        model(x, edge_attr, edge_index)
+    with pytest.raises(ValueError, match="node_in=14"):
+        model(x[:, :10], edge_index, edge_attr)
+    with pytest.raises(ValueError, match="edge_in=3"):
+        model(x, edge_index, edge_attr[:, :2])
+
+
+def test_reset_parameters_redraws() -> None:
+    model = GNS(layer_norm=True)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(0.5)
+    model.reset_parameters()
+    for module in model.modules():
+        if isinstance(module, nn.Linear):  # PyTorch default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+            bound = module.in_features**-0.5
+            assert module.weight.abs().max() <= bound and module.weight.std() > 0.1 * bound
+        elif isinstance(module, nn.LayerNorm):
+            assert torch.all(module.weight == 1) and torch.all(module.bias == 0)
+
+
+def test_gns_flops_hand_count() -> None:
+    model = GNS(node_in=3, edge_in=2, out_features=2, latent=4, hidden=5, message_passing_steps=2)
+    n, e = 6, 10
+    node_enc = 2 * n * (3 * 5 + 5 * 4)
+    edge_enc = 2 * e * (2 * 5 + 5 * 4)
+    block = 2 * e * (12 * 5 + 5 * 4) + 2 * n * (8 * 5 + 5 * 4)
+    decoder = 2 * n * (4 * 5 + 5 * 2)
+    assert model.flops(n, e) == node_enc + edge_enc + 2 * block + decoder
+    # Table 2 model, one graph of 150 particles and 45 neighbours each.
+    assert GNS().flops(150, 150 * 45) > 0
+
+
+# --- Video encoder -------------------------------------------------------------------------
+
+
+def test_video_encoder_is_table_2() -> None:
+    enc = VideoEncoder()
+    assert _sizes(enc.frame_encoder) == [(12288, 256), (256, 192), (192, 192)]
+    assert sum(isinstance(m, nn.Tanh) for m in enc.frame_encoder.layers) == 3  # after each
+    assert (enc.projection.in_features, enc.projection.out_features) == (192, 32)
+    assert (enc.lstm.input_size, enc.lstm.hidden_size, enc.lstm.num_layers) == (32, 32, 1)
+    assert (enc.head.in_features, enc.head.out_features) == (32, 4)
+    assert "MLP(12288; 256; 192; 192" in repr(enc)
+
+
+@pytest.fixture(scope="module")
+def small_encoder() -> VideoEncoder:
+    torch.manual_seed(0)
+    return VideoEncoder(image_size=8, frame_layers=(16, 12), lstm_input=6, lstm_hidden=5)
+
+
+def test_video_encoder_output_range_and_dependence(small_encoder: VideoEncoder) -> None:
+    gen = torch.Generator().manual_seed(0)
+    videos = torch.rand(3, 10, 8, 8, 3, generator=gen)
+    p = small_encoder(videos)
+    assert p.shape == (3, 4)
+    assert torch.all(p.abs() < 1)
+    assert not torch.allclose(p[0], p[1], atol=1e-6)  # different videos, different P
+    # The full-size encoder on a real-size video.
+    full = VideoEncoder()(torch.rand(2, 4, 64, 64, 3, generator=gen))
+    assert full.shape == (2, 4) and torch.all(full.abs() < 1)
+    assert not torch.allclose(full[0], full[1], atol=1e-7)
+
+
+def test_video_encoder_lengths_equal_truncated_videos(small_encoder: VideoEncoder) -> None:
+    gen = torch.Generator().manual_seed(1)
+    videos = torch.rand(3, 9, 8, 8, 3, generator=gen)
+    lengths = torch.tensor([9, 4, 1])
+    p = small_encoder(videos, lengths)
+    for b, length in enumerate(lengths.tolist()):
+        alone = small_encoder(videos[b : b + 1, :length])
+        torch.testing.assert_close(p[b : b + 1], alone, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(small_encoder(videos, [9, 9, 9]), small_encoder(videos))
+    assert not torch.allclose(p[1], small_encoder(videos)[1])
+    with pytest.raises(ValueError, match="lengths"):
+        small_encoder(videos, torch.tensor([0, 3, 3]))
+    with pytest.raises(ValueError, match="lengths"):
+        small_encoder(videos, torch.tensor([10, 3, 3]))
+
+
+def test_video_encoder_uint8_equals_float(small_encoder: VideoEncoder) -> None:
+    gen = torch.Generator().manual_seed(2)
+    raw = torch.randint(0, 256, (2, 5, 8, 8, 3), generator=gen, dtype=torch.uint8)
+    torch.testing.assert_close(small_encoder(raw), small_encoder(raw.float() / 255.0))
+
+
+def test_video_encoder_shape_errors(small_encoder: VideoEncoder) -> None:
+    with pytest.raises(ValueError, match=r"\(B, F, 8, 8, 3\).*got \(5, 8, 8, 3\).*video\[None\]"):
+        small_encoder(torch.rand(5, 8, 8, 3))
+    with pytest.raises(ValueError, match=r"got \(2, 5, 3, 8, 8\).*channels must come last"):
+        small_encoder(torch.rand(2, 5, 3, 8, 8))
+    with pytest.raises(ValueError, match=r"\(B, F, 64, 64, 3\).*got \(1, 2, 32, 32, 3\)"):
+        VideoEncoder()(torch.rand(1, 2, 32, 32, 3))
+    with pytest.raises(ValueError, match="no frames"):
+        small_encoder(torch.rand(2, 0, 8, 8, 3))
+
+
+def test_video_encoder_gradients_and_reset(small_encoder: VideoEncoder) -> None:
+    enc = VideoEncoder(image_size=8, frame_layers=(16, 12), lstm_input=6, lstm_hidden=5)
+    enc(torch.rand(2, 4, 8, 8, 3)).sum().backward()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    before = enc.head.weight.detach().clone()
+    enc.reset_parameters()
+    assert not torch.equal(before, enc.head.weight)
+    direct = VideoEncoder(image_size=8, frame_layers=(16, 12), lstm_input=None, lstm_hidden=5)
+    assert direct.lstm.input_size == 12 and direct(torch.rand(1, 3, 8, 8, 3)).shape == (1, 4)
+
+
+def test_video_encoder_flops_hand_count() -> None:
+    enc = VideoEncoder(
+        image_size=2, channels=1, frame_layers=(3, 2), lstm_input=5, lstm_hidden=4, encoding_dim=2
+    )
+    f = 7
+    frame = 2 * f * (4 * 3 + 3 * 2)
+    projection = 2 * f * 2 * 5
+    lstm = 2 * f * 4 * 4 * (5 + 4)
+    head = 2 * 4 * 2
+    assert enc.flops(f) == frame + projection + lstm + head
+
+
+# --- Integrator ----------------------------------------------------------------------------
+
+
+def test_semi_implicit_euler_reproduces_trajectory() -> None:
+    gen = torch.Generator().manual_seed(0)
+    x = torch.cumsum(torch.randn(6, 20, 2, generator=gen, dtype=torch.float64) * 0.01, 0)
+    for t in range(1, 5):
+        velocity = x[t] - x[t - 1]
+        acceleration = x[t + 1] - 2 * x[t] + x[t - 1]
+        next_x, next_v = semi_implicit_euler(x[t], velocity, acceleration)
+        torch.testing.assert_close(next_x, x[t + 1], atol=1e-14, rtol=0)
+        torch.testing.assert_close(next_v, x[t + 1] - x[t], atol=1e-14, rtol=0)
+    # Constant acceleration from rest: v' = a, x' = x + a (dt = 1 frame).
+    next_x, next_v = semi_implicit_euler(torch.zeros(1, 2), torch.zeros(1, 2), torch.ones(1, 2))
+    assert next_x.tolist() == [[1.0, 1.0]] and next_v.tolist() == [[1.0, 1.0]]

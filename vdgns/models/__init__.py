@@ -1,0 +1,13 @@
+"""The networks of VDGNS as plain :class:`torch.nn.Module` s (no Lightning, no MLflow).
+
+* :class:`GNS`: encode-process-decode graph network, node/edge features -> accelerations;
+* :class:`VideoEncoder`: video ``(B, F, 64, 64, 3)`` -> physical encoding ``P`` ``(B, 4)``;
+* :class:`MLP`: the perceptron both are built from;
+* :func:`semi_implicit_euler`: the integrator, ``v' = v + a``, ``x' = x + v'``.
+"""
+
+from vdgns.models.gns import GNS, InteractionNetwork, semi_implicit_euler
+from vdgns.models.mlp import MLP
+from vdgns.models.video import VideoEncoder
+
+__all__ = ["GNS", "MLP", "InteractionNetwork", "VideoEncoder", "semi_implicit_euler"]

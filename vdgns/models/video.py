@@ -1,0 +1,180 @@
+"""The video encoder: a short video of a material -> its physical encoding ``P``.
+
+Paper section 2 and Appendix B, Table 2 (REFERENCE section 4): every frame is flattened
+(64 * 64 * 3 = 12288 values) and encoded by MLP(12288; 256; 192; 192) with tanh after every
+layer, linearly mapped to the LSTM input (32), the sequence runs through a single-layer LSTM with
+a 32-dimensional hidden state, and the LSTM output at the last frame is mapped to
+``P = tanh(W h + b)`` with 4 values (the size of the baseline's one-hot material class).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from vdgns.models.mlp import MLP
+
+__all__ = ["VideoEncoder"]
+
+
+class VideoEncoder(nn.Module):
+    r"""Frame MLP + LSTM video encoder, :math:`f: F^{t_1:t_n} \mapsto P`.
+
+    .. math::
+        u_t = W_p\, \mathrm{MLP}(\mathrm{vec}(F^{t})) + b_p, \quad
+        h_t = \mathrm{LSTM}(u_t, h_{t-1}), \quad
+        P = \tanh(W_o h_{t_n} + b_o) \in (-1, 1)^{4}
+
+    All frames of all videos go through the frame MLP as one ``(B * F, H * W * C)`` batch.
+    ``P`` is the LSTM output at the last frame, or with ``lengths`` at every video's own last
+    valid frame: the LSTM is causal, so this equals encoding each video cut to its length (the
+    padding after it is never read), which the silhouette-vs-video-length study relies on.
+
+    Args:
+        image_size: frame height and width in pixels (64), or ``(height, width)``.
+        channels: colour channels (3, RGB, channels last).
+        frame_layers: sizes of the frame MLP's layers, every one followed by the activation
+            (Table 2: ``(256, 192, 192)``).
+        lstm_input: size of the linear map from the frame encoding to the LSTM input (32);
+            ``None`` feeds the frame encoding to the LSTM directly.
+        lstm_hidden: LSTM hidden state size (32).
+        encoding_dim: size of ``P`` (4).
+        activation: activation of the frame MLP (``"tanh"``).
+
+    Shapes:
+        ``video`` ``(B, F, H, W, C)``: float in ``[0, 1]``, or ``uint8`` (then divided by 255
+        here); ``lengths`` ``(B,)`` integers in ``[1, F]`` ``->`` ``P`` ``(B, encoding_dim)``.
+    """
+
+    def __init__(
+        self,
+        image_size: int | tuple[int, int] = 64,
+        channels: int = 3,
+        frame_layers: Sequence[int] = (256, 192, 192),
+        lstm_input: int | None = 32,
+        lstm_hidden: int = 32,
+        encoding_dim: int = 4,
+        activation: str = "tanh",
+    ) -> None:
+        super().__init__()
+        if not frame_layers:
+            raise ValueError("frame_layers needs at least one layer size, e.g. (256, 192, 192)")
+        height, width = (image_size, image_size) if isinstance(image_size, int) else image_size
+        self.frame_shape = (int(height), int(width), int(channels))
+        frame_layers = [int(s) for s in frame_layers]
+        self.frame_encoder = MLP(
+            height * width * channels,
+            frame_layers[:-1],
+            frame_layers[-1],
+            activation=activation,
+            activate_output=True,
+        )
+        self.projection: nn.Module = (
+            nn.Linear(frame_layers[-1], lstm_input) if lstm_input is not None else nn.Identity()
+        )
+        self.lstm = nn.LSTM(lstm_input or frame_layers[-1], lstm_hidden, batch_first=True)
+        self.head = nn.Linear(lstm_hidden, encoding_dim)
+        self.encoding_dim = encoding_dim
+
+    def reset_parameters(self) -> None:
+        """Re-draw every weight with PyTorch's default initialisation."""
+        self.frame_encoder.reset_parameters()
+        if isinstance(self.projection, nn.Linear):
+            self.projection.reset_parameters()
+        self.lstm.reset_parameters()
+        self.head.reset_parameters()
+
+    def forward(self, video: Tensor, lengths: Tensor | Sequence[int] | None = None) -> Tensor:
+        """Physical encoding ``P`` ``(B, encoding_dim)`` in ``(-1, 1)``.
+
+        Args:
+            video: ``(B, F, H, W, C)`` float in ``[0, 1]`` or ``uint8``.
+            lengths: optional ``(B,)`` number of valid frames of every (padded) video.
+        """
+        batch, frames = self._check_video(video)
+        dtype = self.head.weight.dtype
+        if video.dtype == torch.uint8:
+            video = video.to(dtype) / 255.0
+        elif video.is_floating_point():
+            video = video.to(dtype)
+        else:
+            raise ValueError(
+                f"VideoEncoder: video must be float in [0, 1] or uint8, got {video.dtype}"
+            )
+        encoded = self.frame_encoder(video.reshape(batch * frames, -1))  # (B * F, 192)
+        sequence = self.projection(encoded).reshape(batch, frames, -1)  # (B, F, 32)
+        outputs, _ = self.lstm(sequence)  # (B, F, hidden)
+        if lengths is None:
+            last = outputs[:, -1]
+        else:
+            index = self._check_lengths(lengths, batch, frames, outputs.device)
+            last = outputs[torch.arange(batch, device=outputs.device), index - 1]
+        return torch.tanh(self.head(last))
+
+    def _check_video(self, video: Tensor) -> tuple[int, int]:
+        """``(B, F)`` of a well-formed video, else a ValueError that shows both shapes."""
+        h, w, c = self.frame_shape
+        expected = f"(B, F, {h}, {w}, {c}) (batch, frames, height, width, channels)"
+        if not isinstance(video, Tensor):
+            raise ValueError(f"VideoEncoder expects a tensor of shape {expected}, got {video!r}")
+        if video.dim() != 5 or tuple(video.shape[2:]) != self.frame_shape:
+            hint = ""
+            if video.dim() == 4 and tuple(video.shape[1:]) == self.frame_shape:
+                hint = "; for a single video add the batch dimension: video[None]"
+            elif video.dim() == 5 and tuple(video.shape[2:]) == (c, h, w):
+                hint = "; channels must come last: video.permute(0, 1, 3, 4, 2)"
+            raise ValueError(
+                f"VideoEncoder expects a video of shape {expected}, got {tuple(video.shape)}{hint}"
+            )
+        if video.shape[1] == 0:
+            raise ValueError("VideoEncoder: the video has no frames (F = 0)")
+        return video.shape[0], video.shape[1]
+
+    @staticmethod
+    def _check_lengths(
+        lengths: Tensor | Sequence[int], batch: int, frames: int, device: torch.device
+    ) -> Tensor:
+        lengths = torch.as_tensor(lengths, device=device)
+        if lengths.shape != (batch,) or lengths.is_floating_point():
+            raise ValueError(
+                f"VideoEncoder: lengths must be ({batch},) integers, got {tuple(lengths.shape)} "
+                f"{lengths.dtype}"
+            )
+        if len(lengths) and (int(lengths.min()) < 1 or int(lengths.max()) > frames):
+            raise ValueError(
+                f"VideoEncoder: lengths must lie in [1, F={frames}], got {lengths.tolist()}"
+            )
+        return lengths.long()
+
+    def flops(self, n_frames: int) -> int:
+        """Forward-pass FLOPs of one video of ``n_frames`` frames (multiply by ``B``).
+
+        ``2 * in * out`` per row of every Linear (frame MLP and projection on ``n_frames``
+        rows, the head on one row) and, per frame, the LSTM's gate matmuls
+        ``2 * 4 * hidden * (input + hidden)``. Biases, activations and the LSTM's elementwise
+        gate arithmetic are not counted.
+        """
+        total = self.frame_encoder.flops(n_frames)
+        if isinstance(self.projection, nn.Linear):
+            total += 2 * self.projection.in_features * self.projection.out_features * n_frames
+        hidden, inputs = self.lstm.hidden_size, self.lstm.input_size
+        total += 2 * 4 * hidden * (inputs + hidden) * n_frames
+        return total + 2 * self.head.in_features * self.head.out_features
+
+    def __repr__(self) -> str:
+        h, w, c = self.frame_shape
+        proj = self.projection
+        projection = (
+            f"Linear({proj.in_features}, {proj.out_features})"
+            if isinstance(proj, nn.Linear)
+            else "Identity"
+        )
+        return (
+            f"{self.__class__.__name__}(\n"
+            f"  frame=({h}, {w}, {c}) -> {self.frame_encoder!r},\n"
+            f"  projection={projection},\n"
+            f"  lstm=LSTM({self.lstm.input_size}, hidden={self.lstm.hidden_size}),\n"
+            f"  head=tanh(Linear({self.head.in_features}, {self.head.out_features})))"
+        )
