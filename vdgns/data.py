@@ -159,6 +159,11 @@ class PairedSampler(DistributedSampler):
     Yields ``state * n_trajectories + video_trajectory``. A ``DistributedSampler``: with
     ``num_replicas`` ranks each takes every ``num_replicas``-th code of the same sequence, and
     Lightning calls ``set_epoch`` on it (and does not wrap it again).
+
+    Args:
+        per_epoch: draw a new order and new pairings every epoch (training); otherwise one fixed,
+            seeded order and pairing (validation and test: comparable across epochs, and a
+            partial pass with ``limit_val_batches`` still covers every material).
     """
 
     def __init__(
@@ -169,6 +174,7 @@ class PairedSampler(DistributedSampler):
         num_replicas: int = 1,
         rank: int = 0,
         drop_last: bool = False,
+        per_epoch: bool = True,
     ) -> None:
         super().__init__(
             dataset,
@@ -178,10 +184,12 @@ class PairedSampler(DistributedSampler):
             seed=seed,
             drop_last=drop_last,
         )
+        self.per_epoch = per_epoch
 
     def codes(self) -> np.ndarray:
+        """The pairing codes of this epoch, for all ranks."""
         ds: StateDataset = self.dataset
-        rng = np.random.default_rng([self.seed, self.epoch if self.shuffle else 0])
+        rng = np.random.default_rng([self.seed, self.epoch if self.per_epoch else 0])
         states = rng.permutation(len(ds)) if self.shuffle else np.arange(len(ds))
         return states * ds.n_traj + ds.draw_videos(states, rng)
 
@@ -265,7 +273,7 @@ class VideoStateDataModule(L.LightningDataModule):
             raise DataError(f"data.pairing={pairing!r}: choose one of {PAIRINGS}")
         if batch_size < 1:
             raise DataError(f"data.batch_size={batch_size}: must be at least 1")
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # the entry point logs the whole config
         self.root = resolve_root(root)
         self.noise = noise if isinstance(noise, NoiseConfig) else NoiseConfig(**noise)
         self.metadata = schema.load_metadata(self.root)
@@ -296,12 +304,12 @@ class VideoStateDataModule(L.LightningDataModule):
         if stage in (None, "test"):
             self.dataset("test")
 
-    def _loader(self, ds: StateDataset, shuffle: bool) -> DataLoader:
+    def _loader(self, ds: StateDataset, train: bool) -> DataLoader:
         world, rank = 1, 0
         if self.trainer is not None:
             world, rank = self.trainer.world_size, self.trainer.global_rank
         sampler = PairedSampler(
-            ds, shuffle=shuffle, seed=self.hparams.seed, num_replicas=world, rank=rank
+            ds, seed=self.hparams.seed, num_replicas=world, rank=rank, per_epoch=train
         )
         nw = self.hparams.num_workers
         return DataLoader(
@@ -315,15 +323,15 @@ class VideoStateDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("train"), shuffle=True)
+        return self._loader(self.dataset("train"), train=True)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(
-            self.dataset(self.hparams.val_split, self.hparams.val_state_stride), shuffle=False
+            self.dataset(self.hparams.val_split, self.hparams.val_state_stride), train=False
         )
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("test"), shuffle=False)
+        return self._loader(self.dataset("test"), train=False)
 
     # ------------------------------------------------------------------ graphs on the device
     def stats_on(self, device: torch.device) -> Stats:

@@ -181,7 +181,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
         log_model=False,
         run_id=run_id,
     )
-    trainer.loggers = [logger]
+    trainer.loggers = [logger, *trainer.loggers]
     trainer.strategy.checkpoint_io = AtomicCheckpointIO()
     if rank0:
         run_id = logger.run_id
@@ -229,7 +229,12 @@ def _log_model(uri: str, run_id: str, model, trainer) -> None:
     with mlflow.start_run(run_id=run_id):
         trainer_ref, model._trainer = model._trainer, None  # do not pickle the trainer
         try:
-            mlflow.pytorch.log_model(model.cpu().eval(), name="model")
+            mlflow.pytorch.log_model(
+                model.cpu().eval(),
+                name="model",
+                serialization_format="pickle",
+                pip_requirements=["torch", "lightning", "torch-geometric", "scipy", "vdgns"],
+            )
         finally:
             model._trainer = trainer_ref
 

@@ -6,19 +6,20 @@ trainer:
   accelerator: auto           # CPU here, a GPU when there is one
   devices: 1                  # `--trainer.devices 2 --trainer.strategy ddp` for DDP
   log_every_n_steps: 50
+  logger: false               # vdgns.fit adds the MLflow logger (and keeps any logger given here)
   num_sanity_val_steps: 0
   enable_progress_bar: true
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:              # best.ckpt by validation loss, and last.ckpt every epoch
+      init_args:              # the best checkpoint by validation loss
         monitor: val/loss
         mode: min
         save_top_k: 1
-        save_last: true
+        save_last: false
         filename: best-epoch{epoch}-step{step}
         auto_insert_metric_name: false
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:              # last.ckpt every 500 steps too, so a kill costs little
+      init_args:              # last.ckpt every 500 steps and at every epoch end (resume)
         every_n_train_steps: 500
         save_top_k: 0
         save_last: true

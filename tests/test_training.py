@@ -1,0 +1,287 @@
+"""Training pipeline on the real tiny data set: pairing, noise, normalisation, integrator, the
+LightningModules, and ``python -m vdgns.fit`` end to end into a real MLflow store."""
+
+from __future__ import annotations
+
+import json
+
+import lightning as L
+import mlflow
+import numpy as np
+import pytest
+import torch
+
+from vdgns import fit
+from vdgns.data import DataError, PairedSampler, VideoStateDataModule, collate
+from vdgns.features import NoiseConfig, build_graph
+from vdgns.models import semi_implicit_euler
+from vdgns.modules import VDGNS, Baseline
+from vdgns.stats import edge_attributes_np
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_data):
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    dm.setup("fit")
+    return dm
+
+
+def batches(dm, loader, n):
+    out = []
+    for i, raw in enumerate(loader):
+        if i == n:
+            break
+        out.append(raw)
+    return out
+
+
+def test_class_matched_pairing(dm):
+    ds = dm.dataset("train")
+    sampler = PairedSampler(ds, seed=0)
+    pairs = []
+    for epoch in range(3):
+        sampler.set_epoch(epoch)
+        codes = np.array(list(sampler))
+        state, video = np.divmod(codes, ds.n_traj)
+        traj = state // len(ds.frames)
+        assert np.array_equal(ds.material_index[traj], ds.material_index[video])  # same material
+        assert (traj != video).all()  # never its own trajectory (default pairing)
+        assert len(set(state)) == len(ds)  # every state once per epoch
+        pairs.append(dict(zip(state, video)))
+    changed = np.mean([pairs[0][s] != pairs[1][s] for s in pairs[0]])
+    assert changed > 0.3  # pairings are drawn anew every epoch
+    # through the real loader too: the video's material is the state's
+    for raw in batches(dm, dm.train_dataloader(), 20):
+        assert torch.equal(raw["material"], raw["video_material"])
+        assert (raw["trajectory"] != raw["video_trajectory"]).all()
+
+
+def test_pairing_any_allows_own_trajectory(tiny_data):
+    dm = VideoStateDataModule(root=str(tiny_data), pairing="any")
+    ds = dm.dataset("train")
+    codes = np.array(list(PairedSampler(ds, seed=1)))
+    state, video = np.divmod(codes, ds.n_traj)
+    traj = state // len(ds.frames)
+    assert np.array_equal(ds.material_index[traj], ds.material_index[video])
+    assert (traj == video).any()
+
+
+def test_distributed_ranks_split_the_states(dm):
+    ds = dm.dataset("train")
+    ranks = [list(PairedSampler(ds, seed=0, num_replicas=2, rank=r)) for r in (0, 1)]
+    assert abs(len(ranks[0]) - len(ranks[1])) == 0
+    states = [set(np.array(r) // ds.n_traj) for r in ranks]
+    assert len(states[0] & states[1]) <= 1  # disjoint (but for the padding)
+    assert len(states[0] | states[1]) == len(ds)
+
+
+def test_noise_only_in_training(dm):
+    raw = collate([dm.dataset("train")[i * dm.dataset("train").n_traj] for i in range(4)])
+    trainer = L.Trainer(logger=False, enable_progress_bar=False, enable_checkpointing=False)
+    dm.trainer = trainer
+    try:
+        trainer.training = True
+        noisy = dm.on_after_batch_transfer(raw, 0)
+        trainer.validating = True
+        clean1 = dm.on_after_batch_transfer(raw, 0)
+        clean2 = dm.on_after_batch_transfer(raw, 0)
+    finally:
+        dm.trainer = None
+    assert torch.equal(clean1.graph.x, clean2.graph.x)
+    assert torch.equal(clean1.graph.edge_attr, clean2.graph.edge_attr)
+    assert not torch.allclose(noisy.graph.x, clean1.graph.x)
+    # the noise has the paper's size: 0.002 on raw velocities, 0.05 on normalised edges
+    dv = (noisy.graph.x - clean1.graph.x)[:, :6] * dm.stats.vel_std.repeat(3)
+    assert abs(dv.std().item() - 0.002) < 2e-4
+    de = noisy.graph.edge_attr - clean1.graph.edge_attr
+    assert abs(de.std().item() - 0.05) < 5e-3
+
+
+def test_random_walk_noise_corrects_the_target(dm):
+    ds = dm.dataset("train")
+    raw = collate([ds[i * ds.n_traj] for i in range(4)])
+    noise = NoiseConfig(kind="random_walk", random_walk_std=1e-3)
+    g = build_graph(
+        raw["window"],
+        raw["batch"],
+        dm.stats,
+        raw["target"],
+        noise,
+        torch.Generator().manual_seed(0),
+    )
+    # DeepMind's correction: integrating the corrected target from the noisy state moves each
+    # particle by its true displacement x_{t+1} - x_t (the target is x_{t+1} + noise of x_t)
+    nxt, _ = semi_implicit_euler(g.position, g.velocity, g.target)
+    w = raw["window"]
+    true_step = (w[:, -1] - w[:, -2]) + raw["target"]
+    torch.testing.assert_close(nxt - g.position, true_step, atol=1e-6, rtol=0)
+    assert not torch.allclose(g.position, raw["window"][:, -1])
+
+
+def test_normalisation(dm):
+    stats = dm.stats
+    a = torch.randn(100, 2) * 1e-3
+    torch.testing.assert_close(stats.denormalise_acc(stats.normalise_acc(a)), a)
+    # z-scored features of clean training states have mean ~0 and std ~1
+    ds = dm.dataset("train")
+    idx = np.random.default_rng(0).choice(len(ds), 64, replace=False)
+    raw = collate([ds[int(i) * ds.n_traj] for i in idx])
+    g = build_graph(raw["window"], raw["batch"], stats, raw["target"])
+    feats = torch.cat([g.x[:, :6].reshape(-1, 2)])
+    assert feats.mean(0).abs().max() < 0.5 and (feats.std(0) - 1).abs().max() < 0.5
+    e = g.edge_attr
+    assert e.mean(0).abs().max() < 0.3 and (e.std(0) - 1).abs().max() < 0.3
+    # the torch edge features equal the numpy ones the statistics were computed with
+    pos = raw["window"][raw["batch"] == 0, -1].double().numpy()
+    ref = edge_attributes_np(pos, stats.radius)
+    ours = (g.edge_attr[: len(ref)] * stats.edge_std + stats.edge_mean).double().numpy()
+    np.testing.assert_allclose(np.sort(ours[:, 0]), np.sort(ref[:, 0]), atol=1e-5)
+
+
+def test_target_and_integrator_reproduce_the_trajectory(tiny_data, dm):
+    ds = dm.dataset("test")
+    k = 0
+    pos = torch.from_numpy(ds.file[ds.names[k]]["position"][()]).double()
+    x, v = pos[103], pos[103] - pos[102]
+    for t in range(103, 398):
+        sample = ds[(k * len(ds.frames) + (t - 103)) * ds.n_traj + 1]
+        assert sample["frame"] == t
+        one, _ = semi_implicit_euler(pos[t], pos[t] - pos[t - 1], sample["target"].double())
+        torch.testing.assert_close(one, pos[t + 1], atol=1e-6, rtol=0)  # one step: float32 exact
+        x, v = semi_implicit_euler(x, v, sample["target"].double())
+    # 295 steps: only the float32 rounding of the stored targets accumulates
+    torch.testing.assert_close(x, pos[398], atol=1e-4, rtol=0)
+
+
+def test_gradients_reach_the_video_encoder(dm):
+    model = VDGNS()
+    model.set_stats(dm.stats)
+    raw = next(iter(dm.train_dataloader()))
+    batch = dm.make_batch(raw, dm.noise)
+    loss, mse = model.model_step(batch)
+    loss.backward()
+    grads = [p.grad for p in model.video_encoder.parameters()]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)
+    assert mse.shape == (batch.num_states,) and torch.isfinite(mse).all()
+
+
+def test_baseline_needs_no_video(dm):
+    model = Baseline()
+    model.set_stats(dm.stats)
+    raw = next(iter(dm.val_dataloader()))
+    raw["video"] = torch.empty(0)
+    batch = dm.make_batch(raw)
+    loss, _ = model.model_step(batch)
+    assert torch.isfinite(loss)
+    enc = model.physical_encoding(batch)
+    assert torch.equal(enc.argmax(1), batch.material) and enc.shape[1] == 4
+    assert not hasattr(model, "video_encoder")
+
+
+def test_data_errors(tmp_path, tiny_data):
+    with pytest.raises(Exception, match="does not exist.*make data"):
+        VideoStateDataModule(root=str(tmp_path / "nowhere"))
+    with pytest.raises(DataError, match="pairing='nope'"):
+        VideoStateDataModule(root=str(tiny_data), pairing="nope")
+    dm = VideoStateDataModule(root=str(tiny_data), first_frame=399)
+    with pytest.raises(DataError, match="too few for first_frame=399"):
+        dm.setup("fit")
+
+
+# ------------------------------------------------------------------------------ fit end to end
+
+
+def fit_args(tiny_data, tmp_path, *extra):
+    return [
+        "--preset",
+        "tiny",
+        "--data.root",
+        str(tiny_data),
+        "--mlflow.tracking_uri",
+        f"sqlite:///{tmp_path}/mlflow.db",
+        "--checkpoint_dir",
+        str(tmp_path / "checkpoints"),
+        "--trainer.max_epochs",
+        "1",
+        "--trainer.limit_train_batches",
+        "6",
+        "--trainer.log_every_n_steps",
+        "2",
+        "--trainer.limit_val_batches",
+        "2",
+        "--trainer.enable_progress_bar",
+        "false",
+        *extra,
+    ]
+
+
+@pytest.mark.parametrize("model", ["vdgns", "baseline"])
+def test_fit_end_to_end(model, tiny_data, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    run_id = fit.main(["--model", model, *fit_args(tiny_data, tmp_path)])
+    out = capsys.readouterr().out
+    assert run_id in out and "mlflow ui --backend-store-uri" in out
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED"
+    tags = run.data.tags
+    assert tags["model"] == model and tags["preset"] == "tiny" and tags["seed"] == "0"
+    meta = json.loads((tiny_data / "metadata.json").read_text())
+    assert tags["dataset_hash"] == meta["dataset_hash"] and tags["code_version"]
+    params = run.data.params
+    assert params["model.gns.latent_size"] == "48" and params["data.batch_size"] == "8"
+    assert params["model.lr"] == "0.0001" and params["data.pairing"] == "other"
+    metrics = run.data.metrics
+    for key in ("train/loss", "val/loss", "val/one_step_mse", "lr-Adam"):
+        assert key in metrics, key
+    assert any(k.startswith("val/one_step_mse/") for k in metrics)
+    arts = {a.path for a in client.list_artifacts(run_id)}
+    assert {"config.yaml", "metadata.json", "checkpoints"} <= arts
+    loaded = mlflow.pytorch.load_model(f"runs:/{run_id}/model")
+    assert type(loaded).__name__ == {"vdgns": "VDGNS", "baseline": "Baseline"}[model]
+    assert bool(loaded.stats_ready)
+    torch.testing.assert_close(loaded.acc_std, torch.tensor(meta["acc_std"], dtype=torch.float32))
+
+
+def test_fit_help_and_usage_errors(capsys):
+    with pytest.raises(SystemExit) as e:
+        fit.main(["--model", "baseline", "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for opt in (
+        "--model.gns.latent_size",
+        "--data.pairing",
+        "--trainer.max_epochs",
+        "--resume",
+        "--mlflow.tracking_uri",
+    ):
+        assert opt in text
+    with pytest.raises(
+        fit.UsageError, match="--model 'vdgnz' is not known: choose one of vdgns, baseline"
+    ):
+        fit.main(["--model", "vdgnz"])
+
+
+def test_training_lowers_the_loss(tiny_data, tmp_path):
+    """A few hundred steps on the tiny data set lower the training loss clearly."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    model = VDGNS(lr=1e-3, lr_decay=1.0)
+    losses = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            losses.append(float(outputs["loss"]))
+
+    trainer = L.Trainer(
+        max_steps=240,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        callbacks=[Record()],
+        enable_model_summary=False,
+    )
+    trainer.fit(model, datamodule=dm)
+    first, last = np.mean(losses[:30]), np.mean(losses[-30:])
+    assert last < 0.7 * first, f"loss {first:.3f} -> {last:.3f}"  # measured 1.55 -> 0.84
