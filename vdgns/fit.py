@@ -201,13 +201,19 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 logger.experiment.log_artifact(run_id, str(Path(tmp) / "config.yaml"))
                 logger.experiment.log_artifact(run_id, str(Path(tmp) / "metadata.json"))
     trainer.fit(model, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    if trainer.interrupted:
+        if rank0:
+            print(
+                f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`"
+            )
+        return run_id if rank0 else None
+    if cfg.evaluate:  # test metrics and the evaluation callbacks, on the best weights
+        best = next(
+            (cb.best_model_path for cb in trainer.checkpoint_callbacks if cb.best_model_path), ""
+        )
+        trainer.test(model, datamodule=dm, ckpt_path=best or None, verbose=False)
     if not rank0:
         return None
-    if trainer.interrupted:
-        print(
-            f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`"
-        )
-        return run_id
     _log_model(uri, run_id, model, trainer)
     exp = logger.experiment_id
     print(f"\nMLflow run {run_id} ({run_name}) in experiment {cfg.mlflow.experiment!r} [{uri}]")
