@@ -84,6 +84,12 @@ def build_cli(model: str, preset: str, args: list[str]):
                 help="checkpoints go to <checkpoint_dir>/<experiment id>/<run id>/",
             )
             parser.add_argument(
+                "--checkpoint_every_n_steps",
+                type=int | None,
+                default=None,
+                help="how often last.ckpt is written (default: the config's, 500 steps)",
+            )
+            parser.add_argument(
                 "--evaluate",
                 type=bool,
                 default=True,
@@ -122,10 +128,10 @@ def main(argv: list[str] | None = None) -> str | None:
 
 def run(cli, model_name: str, preset: str) -> str | None:
     from lightning.fabric.utilities.rank_zero import rank_zero_only
-    from lightning.pytorch.loggers import MLFlowLogger
 
     from vdgns import tracking
     from vdgns.checkpoint import AtomicCheckpointIO
+    from vdgns.logger import ResumableMLFlowLogger
     from vdgns.version import code_version
 
     cfg = cli.config
@@ -173,16 +179,21 @@ def run(cli, model_name: str, preset: str) -> str | None:
         **cfg.mlflow.tags,
     }
     run_name = cfg.mlflow.run_name or f"{model_name}-{tags['preset']}-s{seed}"
-    logger = MLFlowLogger(
+    logger = ResumableMLFlowLogger(
         experiment_name=cfg.mlflow.experiment,
         run_name=run_name,
         tracking_uri=uri,
         tags=tags,
         log_model=False,
         run_id=run_id,
+        resume=cfg.resume is not None,
     )
     trainer.loggers = [logger, *trainer.loggers]
     trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+    if cfg.checkpoint_every_n_steps:
+        for cb in trainer.checkpoint_callbacks:
+            if cb._every_n_train_steps:  # the step-based last.ckpt writer
+                cb._every_n_train_steps = cfg.checkpoint_every_n_steps
     if rank0:
         run_id = logger.run_id
         ckpt_dir = ckpt_root / logger.experiment_id / run_id
