@@ -89,6 +89,7 @@ class StateDataset(Dataset):
             raise DataError(
                 f"video_frames={video_frames}: the videos of {self.path} have {self.info.n_video_frames} frames"
             )
+        self._check_finite()
         # candidate videos of every trajectory: same material (and another trajectory for "other")
         self.candidates: list[np.ndarray] = []
         for k in range(self.n_traj):
@@ -103,6 +104,16 @@ class StateDataset(Dataset):
                 )
             self.candidates.append(same)
         self._file: h5py.File | None = None
+
+    def _check_finite(self) -> None:
+        """Positions with NaN or inf would poison training silently: refuse them, naming the trajectory."""
+        with h5py.File(self.path, "r") as f:
+            for name in self.names:
+                if not np.isfinite(f[name]["position"][()]).all():
+                    raise DataError(
+                        f"{self.path}: trajectory {name} has non-finite positions (NaN or inf); "
+                        f"{schema.REGENERATE}"
+                    )
 
     def __len__(self) -> int:
         return self.n_traj * len(self.frames)

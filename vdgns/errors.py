@@ -6,19 +6,16 @@ import sys
 from contextlib import contextmanager
 
 
+class UsageError(ValueError):
+    """A bad command line; the message says what is valid."""
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     from vdgns.data import DataError
     from vdgns.schema import SchemaError
     from vdgns.tracking import TrackingError
 
-    errors: list[type[BaseException]] = [DataError, SchemaError, TrackingError]
-    try:
-        from vdgns.fit import UsageError
-
-        errors.append(UsageError)
-    except ImportError:  # pragma: no cover
-        pass
-    return tuple(errors)
+    return (DataError, SchemaError, TrackingError, UsageError)
 
 
 @contextmanager

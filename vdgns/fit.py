@@ -19,14 +19,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from vdgns.errors import UsageError
 from vdgns.tracking import MLflowConfig
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 PRESETS = ("paper", "tiny")
-
-
-class UsageError(ValueError):
-    """A bad command line; the message says what is valid."""
 
 
 def _pop_choice(argv: list[str], flag: str, choices, default: str) -> tuple[str, list[str]]:
@@ -111,6 +108,7 @@ def build_cli(model: str, preset: str, args: list[str]):
         parser_kwargs={
             "default_config_files": config_files(model, preset),
             "description": description,
+            "prog": "python -m vdgns.fit",
         },
     )
 
@@ -122,7 +120,11 @@ def main(argv: list[str] | None = None) -> str | None:
 
     model_name, argv = _pop_choice(argv, "--model", list(MODELS), "vdgns")
     preset, argv = _pop_choice(argv, "--preset", PRESETS, "paper")
-    cli = build_cli(model_name, preset, argv)
+    saved, sys.argv = sys.argv, sys.argv[:1]  # the CLI reads `argv` only (DDP re-launches `saved`)
+    try:
+        cli = build_cli(model_name, preset, argv)
+    finally:
+        sys.argv = saved
     return run(cli, model_name, preset)
 
 

@@ -1,0 +1,162 @@
+"""Every bad input gets one sentence that names the problem and the fix, not a deep traceback."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from tests.conftest import REPO
+from vdgns.data import DataError, VideoStateDataModule
+from vdgns.schema import SchemaError, validate
+
+
+@pytest.fixture
+def data_copy(tiny_data, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(tiny_data, out)
+    return out
+
+
+def cli(*args, cwd):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run(
+        [sys.executable, "-m", "vdgns.fit", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        env=env,
+    )
+
+
+def test_missing_folder_and_split(tmp_path, data_copy):
+    with pytest.raises(SchemaError, match=r"data folder .*nowhere does not exist.*make data"):
+        VideoStateDataModule(root=str(tmp_path / "nowhere"))
+    (data_copy / "test.h5").unlink()
+    dm = VideoStateDataModule(root=str(data_copy))
+    with pytest.raises(DataError, match=r"test.h5 is missing.*no 'test' split.*make data"):
+        dm.setup("fit")
+
+
+def test_other_schema_version_and_truncated(data_copy):
+    path = data_copy / "train.h5"
+    with h5py.File(path, "a") as f:
+        f.attrs["schema_version"] = 99
+    with pytest.raises(
+        SchemaError, match="schema version 99, this code reads version 1.*make data"
+    ):
+        validate(path)
+    with h5py.File(path, "a") as f:
+        f.attrs["format"] = "something-else"
+    with pytest.raises(SchemaError, match="is not a vdgns data file"):
+        validate(path)
+    size = path.stat().st_size
+    with open(path, "r+b") as f:
+        f.truncate(size // 3)
+    with pytest.raises(SchemaError, match="not a readable HDF5 file.*truncated"):
+        validate(path)
+
+
+def test_wrong_video_and_nan_positions(data_copy):
+    path = data_copy / "train.h5"
+    with h5py.File(path, "a") as f:
+        video = f["00001/video"][()]
+        del f["00001/video"]
+        f["00001/video"] = video.astype(np.float32)
+    with pytest.raises(
+        SchemaError, match=r"00001/video has shape \(80, 64, 64, 3\) float32.*uint8"
+    ):
+        validate(path)
+    with h5py.File(path, "a") as f:
+        del f["00001/video"]
+        f["00001/video"] = video
+        f["00002/position"][150, 3] = np.nan
+    dm = VideoStateDataModule(root=str(data_copy))
+    with pytest.raises(DataError, match="trajectory 00002 has non-finite positions"):
+        dm.setup("fit")
+
+
+def test_material_without_videos_to_pair_with(data_copy):
+    path = data_copy / "test.h5"
+    with h5py.File(path, "a") as f:  # leave a single water trajectory
+        waters = [k for k in f if f[k].attrs["material"] == "water"]
+        for k in waters[1:]:
+            del f[k]
+        f.attrs["n_trajectories"] = len(f.keys())
+    dm = VideoStateDataModule(root=str(data_copy))
+    with pytest.raises(DataError, match="material 'water' has a single trajectory.*pairing='any'"):
+        dm.setup("test")
+    VideoStateDataModule(root=str(data_copy), pairing="any").setup("test")  # the fix works
+
+
+def test_fewer_frames_than_history(data_copy):
+    path = data_copy / "sweep.h5"
+    with h5py.File(path, "a") as f:
+        for k in f:
+            pos = f[k]["position"][:3]
+            del f[k]["position"]
+            f[k]["position"] = pos
+    with pytest.raises(SchemaError, match="has 3 frames, fewer than the 5 needed"):
+        validate(path, min_frames=5)
+
+
+def test_cli_errors(tiny_data, tmp_path):
+    base = [
+        "--preset",
+        "tiny",
+        "--data.root",
+        str(tiny_data),
+        "--mlflow.tracking_uri",
+        f"sqlite:///{tmp_path}/mlflow.db",
+    ]
+    r = cli("--model", "vdgns", *base, "--model.gns.latnt_size", "3", cwd=tmp_path)
+    assert r.returncode == 2 and "unrecognized arguments: --model.gns.latnt_size" in r.stderr
+    r = cli("--model", "vdgns", *base, "--data.batch_size", "abc", cwd=tmp_path)
+    assert r.returncode == 2 and 'Parser key "data.batch_size"' in r.stderr and "int" in r.stderr
+    r = cli("--model", "gns2", *base, cwd=tmp_path)
+    assert (
+        r.returncode == 2
+        and "--model 'gns2' is not known: choose one of vdgns, baseline" in r.stderr
+    )
+    r = cli("--model", "vdgns", *base, "--resume", "0123456789abcdef", cwd=tmp_path)
+    assert r.returncode == 2 and "there is no MLflow run '0123456789abcdef'" in r.stderr
+    for res in (r,):
+        assert "Traceback" not in res.stderr
+
+
+def test_resume_a_run_of_the_other_model(tiny_data, tmp_path, monkeypatch):
+    from vdgns import fit
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = [
+        "--preset",
+        "tiny",
+        "--data.root",
+        str(tiny_data),
+        "--mlflow.tracking_uri",
+        uri,
+        "--checkpoint_dir",
+        str(tmp_path / "ck"),
+        "--trainer.max_epochs",
+        "1",
+        "--trainer.limit_train_batches",
+        "2",
+        "--trainer.limit_val_batches",
+        "1",
+        "--evaluate",
+        "false",
+        "--trainer.enable_progress_bar",
+        "false",
+    ]
+    run_id = fit.main(["--model", "baseline", *common])
+    with pytest.raises(
+        fit.UsageError, match=f"run {run_id} is a baseline run; resume it with --model baseline"
+    ):
+        fit.main(["--model", "vdgns", *common, "--resume", run_id])

@@ -1,0 +1,185 @@
+"""``python -m vdgns.compare`` on two real tiny runs (VDGNS + baseline) in a real MLflow store.
+
+The helpers :func:`fit_run` and :func:`ensure_evaluation` are shared with the simulate and
+notebook tests: a run made by ``vdgns.fit`` keeps the evaluation JSON the evaluation callbacks
+logged; a run without it gets a small, known one in the same format.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pytest
+
+from vdgns import compare, fit
+from vdgns.tracking import TrackingError
+
+#: Known one-step MSE (raw units) logged when a run has no evaluation of its own.
+FAKE_MSE = {
+    "vdgns": {"water": 12e-8, "snow": 5e-8, "sand": 6e-8, "elastic": 6e-8},
+    "baseline": {"water": 8e-8, "snow": 4e-8, "sand": 5e-8, "elastic": 5e-8},
+}
+
+
+def fit_run(model: str, data: Path, root: Path, *extra: str) -> str:
+    """A real, very short ``vdgns.fit`` run into ``sqlite:///<root>/mlflow.db``; its id."""
+    return fit.main(
+        [
+            "--model", model,
+            "--preset", "tiny",
+            "--data.root", str(data),
+            "--mlflow.tracking_uri", f"sqlite:///{root}/mlflow.db",
+            "--checkpoint_dir", str(root / "checkpoints"),
+            "--trainer.max_epochs", "1",
+            "--trainer.limit_train_batches", "2",
+            "--trainer.limit_val_batches", "1",
+            "--trainer.limit_test_batches", "1",
+            "--trainer.log_every_n_steps", "1",
+            "--trainer.enable_progress_bar", "false",
+            "--trainer.enable_model_summary", "false",
+            *extra,
+        ]
+    )  # fmt: skip
+
+
+def ensure_evaluation(uri: str, run_id: str, model: str, scale: float = 1.0) -> None:
+    """Log ``evaluation/one_step.json`` + ``rollout.json`` (the callbacks' format) if absent."""
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    have = {a.path for a in client.list_artifacts(run_id, "evaluation")}
+    if compare.ONE_STEP not in have:
+        one = {"model": model}
+        for m, v in FAKE_MSE[model].items():
+            one[m] = {"mean": v * scale, "std": v / 2, "ci95": v / 10, "count": 20}
+            if model == "vdgns":
+                one[m]["encoding_variance"] = 0.1
+        client.log_text(run_id, json.dumps(one), compare.ONE_STEP)
+    if compare.ROLLOUT not in have:
+        time = (1.0 + 0.01 * np.arange(1, 31)).tolist()
+        curve = np.linspace(0.0, 0.3 if model == "vdgns" else 0.2, 30)
+        mats = {
+            m: {"mean": (curve * (k + 1)).tolist(), "std": (0.1 * curve).tolist(),
+                "ci95": (0.05 * curve).tolist(), "count": 2, "n_diverged": 0}
+            for k, m in enumerate(FAKE_MSE[model])
+        }  # fmt: skip
+        client.log_text(
+            run_id, json.dumps({"model": model, "time": time, "materials": mats}), compare.ROLLOUT
+        )
+
+
+def read_one_step(uri: str, run_id: str) -> dict:
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    return json.loads(Path(client.download_artifacts(run_id, compare.ONE_STEP)).read_text())
+
+
+@pytest.fixture(scope="module")
+def store(tiny_data, tmp_path_factory):
+    """Two baseline runs (an old one first) and a VDGNS run, each with evaluation JSON."""
+    root = tmp_path_factory.mktemp("compare")
+    uri = f"sqlite:///{root}/mlflow.db"
+    old = fit_run("baseline", tiny_data, root)
+    vdgns = fit_run("vdgns", tiny_data, root)
+    baseline = fit_run("baseline", tiny_data, root)
+    ensure_evaluation(uri, old, "baseline", scale=2.0)
+    ensure_evaluation(uri, vdgns, "vdgns")
+    ensure_evaluation(uri, baseline, "baseline")
+    bare = fit_run("vdgns", tiny_data, root, "--evaluate", "false", "--mlflow.experiment", "bare")
+    return {"uri": uri, "root": root, "vdgns": vdgns, "baseline": baseline, "old": old,
+            "bare": bare}  # fmt: skip
+
+
+def check_comparison(uri: str, run_id: str, vdgns: str, baseline: str) -> None:
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run = client.get_run(run_id)
+    tags = run.data.tags
+    assert run.info.status == "FINISHED"
+    assert tags["kind"] == "comparison" and "model" not in tags
+    assert tags["vdgns_run"] == vdgns and tags["baseline_run"] == baseline
+    assert tags["dataset_hash"] == client.get_run(vdgns).data.tags["dataset_hash"]
+    assert tags["dataset_mismatch"] == "false"
+    arts = {a.path for a in client.list_artifacts(run_id, "comparison")}
+    assert {
+        "comparison/table1.md",
+        "comparison/table1.csv",
+        "comparison/comparison.json",
+        "comparison/rollout_error.png",
+    } <= arts
+    v, b = read_one_step(uri, vdgns), read_one_step(uri, baseline)
+    metrics = run.data.metrics
+    materials = [m for m in v if isinstance(v[m], dict) and m in b]
+    assert materials
+    for m in materials:
+        expected = v[m]["mean"] / b[m]["mean"]
+        assert math.isclose(metrics[f"compare/ratio/{m}"], expected, rel_tol=1e-9), m
+        assert math.isclose(metrics[f"compare/vdgns/{m}"], v[m]["mean"], rel_tol=1e-9)
+    csv_text = Path(client.download_artifacts(run_id, "comparison/table1.csv")).read_text()
+    rows = [line.split(",") for line in csv_text.strip().splitlines()]
+    assert rows[0][:2] == ["material", "vdgns"] and len(rows) == len(materials) + 1
+    assert {r[0] for r in rows[1:]} == set(materials)
+    md = Path(client.download_artifacts(run_id, "comparison/table1.md")).read_text()
+    assert "[x1e-08]" in md and "Ratio VDGNS / Baseline" in md
+
+
+def test_compare_latest_runs(store, capsys):
+    new = compare.main(["--tracking-uri", store["uri"]])
+    out = capsys.readouterr().out
+    # the latest finished runs, not the older baseline run
+    check_comparison(store["uri"], new, store["vdgns"], store["baseline"])
+    assert new in out and "mlflow ui --backend-store-uri" in out
+    assert "One-step MSE [x1e-08] VDGNS" in out
+    v, b = read_one_step(store["uri"], store["vdgns"]), read_one_step(store["uri"], store["baseline"])
+    # the printed table is in the paper's units (x 1e-8)
+    assert f"{v['water']['mean'] / 1e-8:.4g}" in out and f"{b['water']['mean'] / 1e-8:.4g}" in out
+    # a comparison run is not a training run: the next default compare still finds the models
+    again = compare.compare(store["uri"], log=False)
+    assert again.vdgns.run_id == store["vdgns"] and again.baseline.run_id == store["baseline"]
+
+
+def test_compare_explicit_runs(store, capsys):
+    new = compare.main(
+        ["--tracking-uri", store["uri"], "--vdgns", store["vdgns"], "--baseline", store["old"]]
+    )
+    check_comparison(store["uri"], new, store["vdgns"], store["old"])
+    assert store["old"] in capsys.readouterr().out
+
+
+def test_compare_warns_on_other_dataset(store, capsys):
+    client = mlflow.MlflowClient(tracking_uri=store["uri"])
+    client.set_tag(store["old"], "dataset_hash", "0123456789abcdef")
+    try:
+        cmp = compare.compare(store["uri"], vdgns_run=store["vdgns"], baseline_run=store["old"])
+    finally:
+        real = client.get_run(store["vdgns"]).data.tags["dataset_hash"]
+        client.set_tag(store["old"], "dataset_hash", real)
+    err = capsys.readouterr().err
+    assert "WARNING" in err and "DIFFERENT data sets" in err and "0123456789abcdef" in err
+    tags = client.get_run(cmp.run_id).data.tags
+    assert tags["dataset_mismatch"] == "true" and tags["dataset_hash"].startswith("mismatch:")
+
+
+def test_compare_errors(store, capsys):
+    uri = store["uri"]
+    with pytest.raises(TrackingError, match="there is no MLflow run 'nope'"):
+        compare.compare(uri, vdgns_run="nope", log=False)
+    with pytest.raises(TrackingError, match="is a baseline run, but --vdgns needs a vdgns run"):
+        compare.compare(uri, vdgns_run=store["baseline"], log=False)
+    with pytest.raises(TrackingError, match="no FINISHED baseline run in experiment 'bare'"):
+        compare.compare(uri, experiment="bare", log=False)
+    with pytest.raises(TrackingError, match="no FINISHED vdgns run in experiment 'elsewhere'"):
+        compare.compare(uri, experiment="elsewhere", log=False)
+    bare = store["bare"]
+    with pytest.raises(
+        compare.MissingEvaluation,
+        match=rf"run {bare} has no evaluation/one_step.json.*python -m vdgns.evaluate --run-id {bare}",
+    ):
+        compare.compare(uri, vdgns_run=bare, baseline_run=store["baseline"], log=False)
+    # through the command line: one line on stderr, exit status 2
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        compare.cli_main(["--tracking-uri", uri, "--vdgns", "nope"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: there is no MLflow run 'nope'") and err.count("\n") == 1

@@ -1,0 +1,367 @@
+"""``python -m vdgns.compare [--vdgns RUN_ID] [--baseline RUN_ID] [--experiment vdgns]``
+
+Puts a VDGNS run and a baseline run side by side, as the paper's Table 1 and the top-middle panel
+of Figure 1, from the evaluation each run logged (``evaluation/one_step.json`` and
+``evaluation/rollout.json``, written by the evaluation callbacks at the end of ``vdgns.fit`` or by
+``python -m vdgns.evaluate``). By default the latest FINISHED run of each model in the experiment.
+
+The comparison is logged as a new MLflow run of the same experiment (tag ``kind=comparison``):
+``comparison/table1.md``, ``comparison/table1.csv``, ``comparison/comparison.json``,
+``comparison/rollout_error.png`` and the metrics ``compare/ratio/<material>`` (VDGNS / baseline
+one-step MSE). Examples::
+
+    python -m vdgns.compare
+    python -m vdgns.compare --vdgns 1f2e... --baseline 9c8b... --tracking-uri sqlite:///mlflow.db
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vdgns import tracking
+from vdgns.tracking import TrackingError
+
+ONE_STEP = "evaluation/one_step.json"
+ROLLOUT = "evaluation/rollout.json"
+#: Table 1 prints one-step MSE in units of 1e-8.
+SCALE = 1e-8
+#: The two sides of a comparison: model tag -> label on tables and figures.
+LABELS = {"vdgns": "VDGNS", "baseline": "Baseline"}
+
+
+class MissingEvaluation(TrackingError):
+    """A run without (or with broken) evaluation artifacts; the message says how to make them."""
+
+
+@dataclass
+class Evaluation:
+    """What one run's evaluation artifacts hold."""
+
+    run_id: str
+    model: str
+    one_step: dict[str, dict[str, float]]  # {material: {"mean", "std", "ci95", "count"[, ...]}}
+    time: np.ndarray | None  # (T,) seconds of the rollout frames, None without a rollout
+    rollout: dict[str, dict[str, Any]]  # {material: {"mean", "std", "ci95": (T,), "count", ...}}
+
+
+@dataclass
+class Comparison:
+    """The result of :func:`compare`: the two runs, Table 1 side by side, the new run's id."""
+
+    vdgns: Evaluation
+    baseline: Evaluation
+    table: dict[str, dict[str, float]]  # :func:`vdgns.metrics.compare_tables`
+    markdown: str
+    dataset_hashes: tuple[str, str]
+    run_id: str | None = None
+
+    @property
+    def same_dataset(self) -> bool:
+        return self.dataset_hashes[0] == self.dataset_hashes[1]
+
+
+# --------------------------------------------------------------------------- finding runs
+
+
+def find_run(uri: str, experiment: str, model: str, run_id: str | None = None):
+    """The run ``run_id`` (checked to be a ``model`` run), or the latest FINISHED one of ``model``."""
+    if run_id:
+        run = tracking.get_run(uri, run_id)
+        tag = run.data.tags.get("model")
+        if tag != model:
+            what = (
+                f"a {tag} run" if tag else f"not a training run (kind={run.data.tags.get('kind')})"
+            )
+            raise TrackingError(
+                f"run {run_id} is {what}, but --{model} needs a {model} run: pass the run id "
+                f"of a `python -m vdgns.fit --model {model}` run"
+            )
+        if run.info.status != "FINISHED":
+            print(f"note: run {run_id} ({model}) has status {run.info.status}", file=sys.stderr)
+        return run
+    run = tracking.latest_run(uri, experiment, model, finished_only=True)
+    if run is None:
+        raise TrackingError(
+            f"no FINISHED {model} run in experiment {experiment!r} of {uri}: train one with "
+            f"`python -m vdgns.fit --model {model}`, or pass --{model} RUN_ID "
+            f"(and --experiment / --tracking-uri if it lives elsewhere)"
+        )
+    return run
+
+
+def _read_json(client, run_id: str, path: str, dst: str) -> dict:
+    """Download and parse the JSON artifact ``path`` of a run; MissingEvaluation if absent."""
+    parent = path.rsplit("/", 1)[0]
+    names = {a.path for a in client.list_artifacts(run_id, parent)}
+    if path not in names:
+        raise MissingEvaluation(
+            f"run {run_id} has no {path}: evaluate it first with "
+            f"`python -m vdgns.evaluate --run-id {run_id}`"
+        )
+    local = client.download_artifacts(run_id, path, dst)
+    try:
+        return json.loads(Path(local).read_text())
+    except json.JSONDecodeError as e:
+        raise MissingEvaluation(
+            f"run {run_id}: {path} is not valid JSON ({e}); re-evaluate it with "
+            f"`python -m vdgns.evaluate --run-id {run_id}`"
+        ) from None
+
+
+def load_evaluation(uri: str, run) -> Evaluation:
+    """Read ``evaluation/one_step.json`` and ``evaluation/rollout.json`` of an MLflow run."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run_id = run.info.run_id
+    with tempfile.TemporaryDirectory() as tmp:
+        one = _read_json(client, run_id, ONE_STEP, tmp)
+        roll = _read_json(client, run_id, ROLLOUT, tmp)
+    model = str(one.get("model") or run.data.tags.get("model", "?"))
+    one_step = {m: v for m, v in one.items() if isinstance(v, dict)}
+    for m, row in one_step.items():
+        if not {"mean", "std", "ci95"} <= set(row):
+            raise MissingEvaluation(
+                f"run {run_id}: {ONE_STEP} entry {m!r} lacks mean/std/ci95 (has {sorted(row)}); "
+                f"re-evaluate with `python -m vdgns.evaluate --run-id {run_id}`"
+            )
+    if not one_step:
+        raise MissingEvaluation(
+            f"run {run_id}: {ONE_STEP} holds no material; re-evaluate with "
+            f"`python -m vdgns.evaluate --run-id {run_id}`"
+        )
+    materials = roll.get("materials") or {}
+    time = np.asarray(roll["time"], dtype=float) if "time" in roll else None
+    rollout = {
+        m: {
+            **s,
+            **{k: np.asarray(s[k], dtype=float) for k in ("mean", "std", "ci95") if k in s},
+        }
+        for m, s in materials.items()
+    }
+    return Evaluation(run_id, model, one_step, time, rollout)
+
+
+# --------------------------------------------------------------------------- the comparison
+
+
+def table_to_csv(table: dict[str, dict[str, float]]) -> str:
+    """CSV of :func:`vdgns.metrics.compare_tables`: unscaled values, full precision."""
+    cols = [
+        "vdgns",
+        "vdgns_std",
+        "vdgns_ci95",
+        "baseline",
+        "baseline_std",
+        "baseline_ci95",
+        "ratio",
+        "encoding_variance",
+    ]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["material", *cols])
+    for m, row in table.items():
+        w.writerow([m, *(repr(float(row[c])) for c in cols)])
+    return buf.getvalue()
+
+
+def common_time(a: Evaluation, b: Evaluation) -> np.ndarray | None:
+    """The rollout time axis the two runs share (the shorter one when one is a prefix)."""
+    if a.time is None or b.time is None or not a.rollout or not b.rollout:
+        return None
+    n = min(len(a.time), len(b.time))
+    if not np.allclose(a.time[:n], b.time[:n]):
+        raise MissingEvaluation(
+            f"the rollouts of runs {a.run_id} and {b.run_id} have different time axes "
+            f"({a.time[0]:.2f}..{a.time[-1]:.2f} s vs {b.time[0]:.2f}..{b.time[-1]:.2f} s): "
+            f"evaluate both with the same settings (`python -m vdgns.evaluate --run-id ID`)"
+        )
+    return a.time[:n]
+
+
+def _cut(summary: dict[str, dict[str, Any]], n: int) -> dict[str, dict[str, Any]]:
+    return {
+        m: {k: (v[:n] if isinstance(v, np.ndarray) else v) for k, v in s.items()}
+        for m, s in summary.items()
+    }
+
+
+def rollout_figure(a: Evaluation, b: Evaluation, band: str = "std"):
+    """Both models' rollout error curves on one figure (paper Figure 1, top middle), or None."""
+    from vdgns.plots import plot_rollout_error
+
+    time = common_time(a, b)
+    if time is None:
+        return None
+    n = len(time)
+    summaries = {LABELS["vdgns"]: _cut(a.rollout, n), LABELS["baseline"]: _cut(b.rollout, n)}
+    return plot_rollout_error(summaries, time, band=band)
+
+
+def build_comparison(a: Evaluation, b: Evaluation, hashes: tuple[str, str]) -> Comparison:
+    from vdgns.metrics import compare_tables, comparison_to_markdown
+
+    table = compare_tables(a.one_step, b.one_step)
+    if not table:
+        raise MissingEvaluation(
+            f"runs {a.run_id} and {b.run_id} share no material in {ONE_STEP} "
+            f"({sorted(a.one_step)} vs {sorted(b.one_step)})"
+        )
+    return Comparison(a, b, table, comparison_to_markdown(table, scale=SCALE), hashes)
+
+
+def _finite(x: float) -> bool:
+    return x is not None and math.isfinite(x)
+
+
+def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseline_run) -> str:
+    """Log ``cmp`` as a new run of ``experiment``; returns its id."""
+    import mlflow
+    from mlflow.entities import Metric
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
+    vh, bh = cmp.dataset_hashes
+    preset = vdgns_run.data.tags.get("preset", "")
+    tags = {
+        "kind": "comparison",
+        "vdgns_run": cmp.vdgns.run_id,
+        "baseline_run": cmp.baseline.run_id,
+        "dataset_hash": vh if cmp.same_dataset else f"mismatch:{vh}/{bh}",
+        "vdgns_dataset_hash": vh,
+        "baseline_dataset_hash": bh,
+        "dataset_mismatch": str(not cmp.same_dataset).lower(),
+        "preset": preset,
+        "code_version": _code_version(),
+    }
+    run = client.create_run(exp_id, tags=tags, run_name=f"compare-{preset or 'runs'}")
+    run_id = run.info.run_id
+    try:
+        client.log_text(run_id, cmp.markdown, "comparison/table1.md")
+        client.log_text(run_id, table_to_csv(cmp.table), "comparison/table1.csv")
+        payload = {
+            "vdgns_run": cmp.vdgns.run_id,
+            "baseline_run": cmp.baseline.run_id,
+            "dataset_hashes": list(cmp.dataset_hashes),
+            "table": cmp.table,
+        }
+        client.log_text(run_id, json.dumps(payload, indent=2), "comparison/comparison.json")
+        fig = rollout_figure(cmp.vdgns, cmp.baseline)
+        if fig is not None:
+            client.log_figure(run_id, fig, "comparison/rollout_error.png")
+        else:
+            print("note: no rollout curves in one of the runs: no rollout_error.png")
+        now = int(run.info.start_time)
+        metrics = []
+        for m, row in cmp.table.items():
+            for key, name in (("ratio", "ratio"), ("vdgns", "vdgns"), ("baseline", "baseline")):
+                if _finite(row[key]):
+                    metrics.append(Metric(f"compare/{name}/{m}", float(row[key]), now, 0))
+        client.log_batch(run_id, metrics=metrics)
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        raise
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+def _code_version() -> str:
+    from vdgns.version import code_version
+
+    return code_version()
+
+
+def compare(
+    tracking_uri: str | None = None,
+    experiment: str = "vdgns",
+    vdgns_run: str | None = None,
+    baseline_run: str | None = None,
+    log: bool = True,
+) -> Comparison:
+    """Compare a VDGNS and a baseline run (default: the latest finished ones); log it if ``log``."""
+    uri = tracking.resolve_tracking_uri(tracking_uri)
+    tracking.configure_client()
+    tracking.check_reachable(uri)
+    vrun = find_run(uri, experiment, "vdgns", vdgns_run)
+    brun = find_run(uri, experiment, "baseline", baseline_run)
+    hashes = (
+        vrun.data.tags.get("dataset_hash", "unknown"),
+        brun.data.tags.get("dataset_hash", "unknown"),
+    )
+    cmp = build_comparison(load_evaluation(uri, vrun), load_evaluation(uri, brun), hashes)
+    if not cmp.same_dataset:
+        bar = "!" * 78
+        print(
+            f"{bar}\nWARNING: the runs were trained on DIFFERENT data sets: vdgns run "
+            f"{vrun.info.run_id} has dataset_hash {hashes[0]}, baseline run {brun.info.run_id} "
+            f"has {hashes[1]}.\nThe numbers below do not compare like with like.\n{bar}",
+            file=sys.stderr,
+        )
+    if log:
+        cmp.run_id = log_comparison(uri, experiment, cmp, vrun, brun)
+    return cmp
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m vdgns.compare",
+        description="Table 1 and the rollout-error panel of a VDGNS run beside a baseline run, "
+        "logged as a new MLflow run (kind=comparison).",
+    )
+    p.add_argument("--vdgns", metavar="RUN_ID", help="VDGNS run (default: latest FINISHED)")
+    p.add_argument("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
+    p.add_argument("--experiment", default="vdgns", help="MLflow experiment (default: vdgns)")
+    p.add_argument(
+        "--tracking-uri",
+        default=None,
+        help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> str | None:
+    """Run the comparison, print Table 1 (x1e-8) and the new run; returns the new run id."""
+    args = _parser().parse_args(argv)
+    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    cmp = compare(uri, args.experiment, args.vdgns, args.baseline)
+    print(
+        f"Table 1: one-step MSE [x{SCALE:g}], VDGNS run {cmp.vdgns.run_id} vs baseline run "
+        f"{cmp.baseline.run_id}\n"
+    )
+    print(cmp.markdown)
+    if not cmp.same_dataset:
+        print("WARNING: different data sets (dataset_hash): see above.\n")
+    import mlflow
+
+    exp = mlflow.MlflowClient(tracking_uri=uri).get_run(cmp.run_id).info.experiment_id
+    print(f"comparison run {cmp.run_id} in experiment {args.experiment!r} [{uri}]")
+    print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{cmp.run_id}")
+    return cmp.run_id
+
+
+def cli_main(argv: list[str] | None = None) -> int:
+    """``main`` with user errors as one line on stderr and exit status 2."""
+    from vdgns.errors import friendly
+
+    with friendly():
+        main(argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())
