@@ -10,9 +10,10 @@ Two measurements (``make bench-data``; ``docs/benchmarks.md`` explains them):
 2. **One trajectory per launch**: the same solver (:func:`data_gen.mpm.simulate`) run on a
    representative subset of the preset's trajectories, once one disc per launch and once in
    batches of ``chunk_size`` as the generator does, in this single process. The one-per-launch
-   time of the whole preset is *extrapolated* from the subset with a least-squares fit
-   ``time = a + b * particles`` over the per-trajectory times (particle counts of every
-   trajectory come from the seeded initial conditions, which cost milliseconds to draw).
+   time of the whole preset is *extrapolated* as ``a + b * particles`` per trajectory, with
+   ``a`` the measured cost of a launch of a one-particle disc and ``b`` the subset's time per
+   particle (the particle counts of every trajectory come from the seeded initial conditions,
+   which cost milliseconds to draw).
 
 The numbers are printed as a table and stored under the key ``"data_gen"`` of
 ``bench/results.json`` (the other benchmark, ``python -m vdgns.bench``, writes ``"vdgns"``).
@@ -313,7 +314,8 @@ def per_launch(cfg: dict, subset: int, repeats: int = 1) -> dict:
     """One disc per solver launch vs batches of ``chunk_size`` on the same subset, one process.
 
     Returns the measured subset times and the one-per-launch time of the whole preset
-    extrapolated with ``time = a + b * particles`` fitted to the per-trajectory times.
+    extrapolated as ``a + b * particles`` per trajectory: ``a`` is the measured time of a launch
+    with a one-particle disc, ``b`` the subset's remaining time per particle.
     """
     from data_gen import mpm
 
@@ -346,10 +348,15 @@ def per_launch(cfg: dict, subset: int, repeats: int = 1) -> dict:
             mpm.simulate(chosen[c : c + size], n_frames, solver)
         batched.append(time.perf_counter() - t0)
     n_sub = counts[idx]
-    if len(idx) > 1:  # polyfit returns the highest degree first: (slope, intercept)
-        b, a = np.polyfit(n_sub.astype(float), single, 1)
-    else:
-        a, b = 0.0, single[0] / n_sub[0]
+    # Fixed cost of a launch (399 kernel calls, grid clears, checks): a one-particle disc.
+    dot = mpm.Disc("water", 45.0, np.array([0.5, 0.5]), 0.01, np.array([[0.5, 0.5]], np.float32))
+    overhead = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        mpm.simulate([dot], n_frames, solver)
+        overhead.append(time.perf_counter() - t0)
+    a = float(np.median(overhead))
+    b = max(float(single.sum()) - a * len(idx), 0.0) / float(n_sub.sum())
     predicted_serial = float(a * len(counts) + b * counts.sum())
     jobs = int(cfg["jobs"])
     batched_s = float(min(batched))
@@ -365,8 +372,8 @@ def per_launch(cfg: dict, subset: int, repeats: int = 1) -> dict:
         "one_per_launch_particle_substeps_per_s": particle_substeps(cfg, int(n_sub.sum()))
         / float(single.sum()),
         "batched_particle_substeps_per_s": particle_substeps(cfg, int(n_sub.sum())) / batched_s,
-        "fit_seconds_per_launch": float(a),
-        "fit_seconds_per_particle": float(b),
+        "launch_overhead_s": a,
+        "seconds_per_particle": b,
         "extrapolated_one_per_launch_serial_s": predicted_serial,
         "extrapolated_one_per_launch_with_jobs_s": predicted_serial / max(jobs, 1),
         "jobs": jobs,
@@ -414,8 +421,8 @@ def format_report(res: dict) -> str:
         f"   subset, batches of {e['chunk_size']:<2}                    "
         f"{p['subset_batched_s']:7.2f} s  ({p['batched_particle_substeps_per_s'] / 1e6:.2f} M "
         f"particle-substeps/s)  -> batching x{p['batched_speedup']:.2f}",
-        f"   fit: {p['fit_seconds_per_launch'] * 1e3:.1f} ms per launch + "
-        f"{p['fit_seconds_per_particle'] * 1e3:.3f} ms per particle (whole trajectory)",
+        f"   model: {p['launch_overhead_s'] * 1e3:.1f} ms per launch (a 1-particle disc) + "
+        f"{p['seconds_per_particle'] * 1e3:.3f} ms per particle (whole trajectory, from the subset)",
         f"   EXTRAPOLATED one-per-launch solver time of all {p['all_trajectories']} trajectories: "
         f"{p['extrapolated_one_per_launch_serial_s']:.1f} s serial, "
         f"{p['extrapolated_one_per_launch_with_jobs_s']:.1f} s over {p['jobs']} jobs "

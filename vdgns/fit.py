@@ -93,6 +93,7 @@ def build_cli(model: str, preset: str, args: list[str]):
                 help="run the evaluation callbacks on the test split at the end",
             )
             parser.link_arguments("data.history", "model.history")
+            parser.link_arguments("seed_everything", "data.seed", compute_fn=_seed_of)
 
     description = f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (
         __doc__ or ""
@@ -111,6 +112,11 @@ def build_cli(model: str, preset: str, args: list[str]):
             "prog": "python -m vdgns.fit",
         },
     )
+
+
+def _seed_of(seed) -> int:
+    """``seed_everything`` (an int, or True/False) as the data module's pairing seed."""
+    return seed if isinstance(seed, int) and not isinstance(seed, bool) else 0
 
 
 def main(argv: list[str] | None = None) -> str | None:

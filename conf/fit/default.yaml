@@ -42,6 +42,5 @@ data:
   val_split: test
   val_state_stride: 10
   num_workers: 0
-  seed: 0
 mlflow:
   experiment: vdgns

@@ -1,0 +1,754 @@
+"""The paper's Results computed from a trained simulator and its data module: plain functions.
+
+No Lightning trainer and no MLflow here: a model (a :class:`vdgns.modules.Simulator`, VDGNS or
+the baseline) and a :class:`vdgns.data.VideoStateDataModule` in, numpy results out. Every
+function runs under ``torch.no_grad()`` in eval mode on the model's device and batches many
+states into one graph (at most ``max_nodes`` particles per forward pass); the numbers are then
+reduced by :mod:`vdgns.metrics` (REFERENCE section 6):
+
+* :func:`one_step` - one-step acceleration MSE of every (strided) state -> Table 1;
+* :func:`rollouts` - 1 s -> 4 s rollouts of the test trajectories, Wasserstein-1 per frame;
+* :func:`noise_robustness` - one-step MSE under the training noise scaled by each level;
+* :func:`latent_space` - PCA + KDE of the test videos' encodings (VDGNS only);
+* :func:`silhouette_vs_length` - silhouette score of the encodings vs video length (VDGNS);
+* :func:`linearity` - R^2 of predictions along encoding interpolations (VDGNS);
+* :func:`friction_sweep` - one-step MSE per friction angle of the ``sweep`` split.
+
+Pairing: as in training, a state is paired with a video of *another* trajectory of the same
+class, drawn with a fixed seed (the data module's ``pairing`` decides for :func:`one_step`);
+in the friction sweep a class is a friction angle, so the video is of another trajectory with
+the same angle, or the state's own one when the angle has a single trajectory. Each video is
+encoded once and its encoding reused by every state it is paired with (identical to encoding
+it per state). The baseline has no video: its P is the one-hot class of the state (sand for
+the whole sweep); the latent-space studies do not apply to it.
+
+MSEs are in raw units (box units per frame^2), the plain mean over the particles and the two
+dimensions of a state, i.e. without the authors' 4x error (REFERENCE section 6).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from sklearn.decomposition import PCA
+from torch import Tensor
+
+from vdgns import metrics
+from vdgns.data import DataError, StateDataset, VideoStateDataModule, collate
+from vdgns.features import NoiseConfig
+from vdgns.rollout import rollout
+from vdgns.schema import MATERIALS
+
+#: Most particles in one graph (one forward pass); bounds the memory of the edge latents.
+MAX_NODES = 30_000
+#: Videos encoded per forward pass of the video encoder.
+VIDEO_CHUNK = 16
+NOISE_LEVELS: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0)
+VIDEO_LENGTHS: tuple[int, ...] = (5, 10, 20, 40, 80)
+
+__all__ = [
+    "FrictionResult",
+    "LatentResult",
+    "LinearityResult",
+    "NoiseResult",
+    "OneStepResult",
+    "RolloutResult",
+    "SilhouetteResult",
+    "encode_videos",
+    "friction_sweep",
+    "latent_space",
+    "linearity",
+    "noise_robustness",
+    "one_step",
+    "rollouts",
+    "silhouette_vs_length",
+    "uses_video",
+]
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def uses_video(model) -> bool:
+    """True for a model whose physical encoding comes from a video (VDGNS)."""
+    return hasattr(model, "encode_video")
+
+
+def _require_video(model, what: str) -> None:
+    if not uses_video(model):
+        raise ValueError(
+            f"{what} needs a VDGNS model: the {getattr(model, 'model_name', 'given')} model has "
+            f"no video encoder"
+        )
+
+
+@contextmanager
+def evaluating(model):
+    """``torch.no_grad()`` and eval mode, restoring the model's previous mode afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        model.train(was_training)
+
+
+def _device(model) -> torch.device:
+    return next(model.parameters()).device
+
+
+def _read_videos(ds: StateDataset, trajectories: Sequence[int], frames: int | None) -> np.ndarray:
+    """(K, F, 64, 64, 3) uint8 videos; ``frames=None`` takes the data module's ``video_frames``."""
+    if frames is None:
+        return np.stack([ds.read_video(k) for k in trajectories])
+    return np.stack([ds.file[ds.names[k]]["video"][:frames] for k in trajectories])
+
+
+def _encode(model, videos: np.ndarray) -> Tensor:
+    """(K, P) encodings on the model's device of uint8 videos ``(K, F, 64, 64, 3)``, chunked."""
+    device = _device(model)
+    out = [
+        model.encode_video(torch.from_numpy(videos[i : i + VIDEO_CHUNK]).to(device))
+        for i in range(0, len(videos), VIDEO_CHUNK)
+    ]
+    return torch.cat(out)
+
+
+def encode_videos(model, ds: StateDataset, frames: int | None = None) -> np.ndarray:
+    """(K, P) physical encodings of the videos of every trajectory of ``ds`` (VDGNS).
+
+    ``frames``: the first ``frames`` frames of each video; ``None`` the data module's
+    ``video_frames`` (what the model was trained on).
+    """
+    _require_video(model, "encode_videos")
+    with evaluating(model):
+        return _encode(model, _read_videos(ds, range(ds.n_traj), frames)).cpu().double().numpy()
+
+
+def _sample(
+    ds: StateDataset, window: np.ndarray, k: int, t: int, video: int
+) -> dict[str, Tensor | int]:
+    """One state in the layout of :meth:`StateDataset.__getitem__`, without reading a video.
+
+    ``window`` is x_{t-C} .. x_{t+1} ``(C + 2, N, 2)``; the target is the same finite
+    difference as the data set's, a_t = x_{t+1} - 2 x_t + x_{t-1}.
+    """
+    w = torch.from_numpy(np.ascontiguousarray(window)).transpose(0, 1)  # (N, C + 2, 2)
+    return {
+        "window": w[:, :-1],
+        "target": w[:, -1] - 2 * w[:, -2] + w[:, -3],
+        "video": torch.zeros(0, dtype=torch.uint8),
+        "material": int(ds.material_index[k]),
+        "video_material": int(ds.material_index[video]),
+        "trajectory": int(k),
+        "video_trajectory": int(video),
+        "frame": int(t),
+    }
+
+
+def _state_batches(
+    ds: StateDataset, states: np.ndarray, videos: np.ndarray, max_nodes: int
+) -> Iterator[tuple[np.ndarray, dict]]:
+    """Collated batches of the states ``states`` (indices into ``ds``) paired with ``videos``.
+
+    Yields ``(positions in states, raw batch)`` with at most ``max_nodes`` particles per batch
+    (at least one state). Each trajectory's positions are read once per run of its states.
+    """
+    c = ds.history
+    samples: list[dict] = []
+    index: list[int] = []
+    nodes = 0
+    cached_k, positions = -1, None
+    for i, (s, v) in enumerate(zip(states, videos)):
+        k, t = ds.state(int(s))
+        if k != cached_k:
+            cached_k, positions = k, ds.file[ds.names[k]]["position"][()]
+        n = positions.shape[1]
+        if samples and nodes + n > max_nodes:
+            yield np.array(index), collate(samples)
+            samples, index, nodes = [], [], 0
+        samples.append(_sample(ds, positions[t - c : t + 2], k, t, int(v)))
+        index.append(i)
+        nodes += n
+    if samples:
+        yield np.array(index), collate(samples)
+
+
+def _to(raw: dict, device: torch.device) -> dict:
+    return {k: v.to(device) for k, v in raw.items()}
+
+
+def _per_state_mean(values: Tensor, batch: Tensor, n_states: int) -> Tensor:
+    """(S,) mean over the particles of each state of per-particle ``values (N,)``."""
+    total = torch.zeros(n_states, dtype=values.dtype, device=values.device)
+    total.index_add_(0, batch, values)
+    return total / torch.bincount(batch, minlength=n_states).clamp(min=1)
+
+
+def _state_mse(
+    model,
+    dm: VideoStateDataModule,
+    ds: StateDataset,
+    states: np.ndarray,
+    videos: np.ndarray,
+    table: Tensor | None,
+    noise: NoiseConfig | None = None,
+    seed: int = 0,
+    max_nodes: int = MAX_NODES,
+) -> np.ndarray:
+    """(S,) one-step MSE of each state; P = ``table[video trajectory]`` (VDGNS) or one-hot."""
+    device = _device(model)
+    generator = None
+    if noise is not None and noise.kind != "none":
+        generator = torch.Generator(device=device).manual_seed(seed)
+    out = np.empty(len(states))
+    for index, raw in _state_batches(ds, states, videos, max_nodes):
+        batch = dm.make_batch(_to(raw, device), noise, generator)
+        encoding = model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
+        pred = model.predict_acceleration(batch.graph, encoding)
+        err = (pred.double() - batch.graph.target.double()).pow(2).mean(1)  # (N,)
+        out[index] = _per_state_mean(err, batch.graph.batch, batch.num_states).cpu().numpy()
+    return out
+
+
+def _video_table(model, ds: StateDataset) -> Tensor | None:
+    """(K, P) encodings of every trajectory's video on the device (VDGNS), else None."""
+    if not uses_video(model):
+        return None
+    return _encode(model, _read_videos(ds, range(ds.n_traj), None))
+
+
+def _others_of_class(classes: np.ndarray, k: int) -> np.ndarray:
+    """Trajectories of the class of ``k`` other than ``k``; ``[k]`` when it is alone."""
+    same = np.flatnonzero(classes == classes[k])
+    other = same[same != k]
+    return other if len(other) else np.array([k])
+
+
+def _materials_present(material_index: np.ndarray) -> list[str]:
+    present = set(np.asarray(material_index).tolist())
+    return [m for i, m in enumerate(MATERIALS) if i in present]
+
+
+# --------------------------------------------------------------------------- one-step MSE
+
+
+@dataclass
+class OneStepResult:
+    """Per-state one-step MSE of a split; Table 1 via :meth:`table`.
+
+    Attributes:
+        mse: ``(S,)`` one-step MSE of each state (raw units).
+        material, trajectory, frame, video_trajectory: ``(S,)`` per state.
+        encodings: ``(K, P)`` encodings of the split's videos, one per trajectory (VDGNS), or None.
+        encoding_material: ``(K,)`` class index of each video.
+    """
+
+    model: str
+    split: str
+    mse: np.ndarray
+    material: np.ndarray
+    trajectory: np.ndarray
+    frame: np.ndarray
+    video_trajectory: np.ndarray
+    encodings: np.ndarray | None
+    encoding_material: np.ndarray
+
+    def table(self) -> dict[str, dict[str, float]]:
+        """:func:`vdgns.metrics.one_step_mse_table`: mean, std, ci95, count[, encoding_variance]."""
+        if self.encodings is None:
+            return metrics.one_step_mse_table(self.mse, self.material)
+        return metrics.one_step_mse_table(
+            self.mse, self.material, self.encodings, self.encoding_material
+        )
+
+
+def _one_step(
+    model,
+    dm: VideoStateDataModule,
+    ds: StateDataset,
+    table: Tensor | None,
+    noise: NoiseConfig | None,
+    seed: int,
+    max_nodes: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states, paired videos, per-state MSE) of every state of ``ds``."""
+    states = np.arange(len(ds))
+    videos = ds.draw_videos(states, np.random.default_rng(seed))
+    return states, videos, _state_mse(model, dm, ds, states, videos, table, noise, seed, max_nodes)
+
+
+def one_step(
+    model,
+    dm: VideoStateDataModule,
+    split: str = "test",
+    state_stride: int = 1,
+    noise: NoiseConfig | None = None,
+    seed: int = 0,
+    max_nodes: int = MAX_NODES,
+) -> OneStepResult:
+    """One-step MSE of every ``state_stride``-th state of ``split`` (Table 1).
+
+    Each state is paired with a class-matched video drawn with ``seed`` (the data module's
+    pairing: another trajectory by default). ``noise``: input noise as in training (seeded by
+    ``seed``), None for clean inputs (the paper's evaluation).
+    """
+    ds = dm.dataset(split, state_stride)
+    with evaluating(model):
+        table = _video_table(model, ds)
+        states, videos, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
+    traj = states // len(ds.frames)
+    return OneStepResult(
+        model=model.model_name,
+        split=split,
+        mse=mse,
+        material=ds.material_index[traj],
+        trajectory=traj,
+        frame=ds.frames[states % len(ds.frames)],
+        video_trajectory=videos,
+        encodings=None if table is None else table.cpu().double().numpy(),
+        encoding_material=ds.material_index.copy(),
+    )
+
+
+# --------------------------------------------------------------------------- noise
+
+
+@dataclass
+class NoiseResult:
+    """One-step MSE per noise level (fractions of the training noise) and its % increase.
+
+    Attributes:
+        levels: ``(L,)`` noise levels, ascending, 0 included.
+        mse: ``{material: [mean MSE at each level]}``.
+        increase: ``{material: [% increase over level 0 at each level]}``.
+    """
+
+    model: str
+    levels: list[float]
+    mse: dict[str, list[float]]
+    increase: dict[str, list[float]]
+    count: dict[str, int]
+
+    def increase_by_level(self) -> dict[str, dict[float, float]]:
+        """``{material: {level: %}}``, the layout of :func:`vdgns.plots.plot_noise_robustness`."""
+        return {m: dict(zip(self.levels, v)) for m, v in self.increase.items()}
+
+
+def noise_robustness(
+    model,
+    dm: VideoStateDataModule,
+    levels: Sequence[float] = NOISE_LEVELS,
+    split: str = "test",
+    state_stride: int = 10,
+    seed: int = 0,
+    max_nodes: int = MAX_NODES,
+) -> NoiseResult:
+    """One-step MSE with the training noise ``dm.noise.scaled(level)`` at every level.
+
+    Every level sees the same states, videos and standard-normal draws (one seed), scaled: the
+    curves differ only by the noise size. Level 0 (clean inputs) is added when missing.
+    """
+    levels = sorted({float(x) for x in levels} | {0.0})
+    if levels[0] < 0:
+        raise ValueError(f"noise levels must be >= 0, got {levels}")
+    ds = dm.dataset(split, state_stride)
+    by_level: dict[float, dict[str, float]] = {}
+    with evaluating(model):
+        table = _video_table(model, ds)
+        for level in levels:
+            noise = dm.noise.scaled(level) if level > 0 else None
+            states, _, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
+            material = ds.material_index[states // len(ds.frames)]
+            by_level[level] = {
+                m: row["mean"] for m, row in metrics.one_step_mse_table(mse, material).items()
+            }
+    increase = metrics.noise_increase(by_level)
+    counts = metrics.one_step_mse_table(mse, material)
+    return NoiseResult(
+        model=model.model_name,
+        levels=levels,
+        mse={m: [by_level[lv][m] for lv in levels] for m in by_level[0.0]},
+        increase={m: [inc[lv] for lv in levels] for m, inc in increase.items()},
+        count={m: int(row["count"]) for m, row in counts.items()},
+    )
+
+
+# --------------------------------------------------------------------------- rollouts
+
+
+@dataclass
+class RolloutResult:
+    """Rollouts of the test trajectories and their Wasserstein-1 error over time.
+
+    Attributes:
+        time: ``(T,)`` time in seconds of each evaluated frame (frame index x dt).
+        curves: ``(R, T)`` W1 distance (box units) of each rollout, ``inf`` once diverged.
+        material: ``(R,)`` class index; names: trajectory names; video_trajectory: the video
+            used for P (index into the split).
+        diverged: ``(R,)`` rollouts that left the box or became non-finite.
+        summary: :func:`vdgns.metrics.summarise_rollouts` per material.
+        animations: ``[{"name", "material", "true", "pred"}]`` with ``(steps, N, 2)`` positions of
+            the first few trajectories (one per material first), for GIFs.
+    """
+
+    model: str
+    start: int
+    steps: int
+    dt: float
+    time: np.ndarray
+    curves: np.ndarray
+    material: np.ndarray
+    names: list[str]
+    video_trajectory: np.ndarray
+    diverged: np.ndarray
+    summary: dict[str, dict]
+    animations: list[dict]
+
+
+def _balanced(material_index: np.ndarray, n: int | None) -> np.ndarray:
+    """Trajectory indices ordered round-robin over materials (first of each material first)."""
+    rank = np.zeros(len(material_index), dtype=int)
+    for m in np.unique(material_index):
+        sel = np.flatnonzero(material_index == m)
+        rank[sel] = np.arange(len(sel))
+    order = np.lexsort((material_index, rank))
+    return order if n is None else order[:n]
+
+
+def rollouts(
+    model,
+    dm: VideoStateDataModule,
+    start: int = 100,
+    steps: int = 300,
+    max_trajectories: int | None = None,
+    seed: int = 0,
+    split: str = "test",
+    frame_stride: int = 1,
+    keep: int = 4,
+    max_error: float | None = None,
+    escape: float = 0.5,
+) -> RolloutResult:
+    """Roll every test trajectory out from frame ``start`` (1 s) for ``steps`` frames (to 4 s).
+
+    The input window is x_{start-C} .. x_start of the truth; P comes from the video of another
+    trajectory of the same material (seeded) or the one-hot class. All trajectories are rolled
+    out in one batched :func:`vdgns.rollout.rollout`. ``steps`` is cut to the frames the data
+    holds (400 frames: 299 steps, to t = 3.99 s). W1 is evaluated every ``frame_stride``-th
+    frame and at the last one. A rollout that diverges (leaves the box by ``escape``,
+    non-finite, or W1 above ``max_error``) is counted in ``n_diverged``, not averaged.
+
+    Args:
+        max_trajectories: at most this many trajectories, balanced over materials (None: all).
+        keep: predicted positions of this many trajectories are kept for animations.
+    """
+    ds = dm.dataset(split)
+    c = ds.history
+    steps = min(int(steps), ds.info.n_frames - 1 - int(start))
+    if start < c or steps < 1:
+        raise DataError(
+            f"rollout from frame {start} needs {c} earlier frames and at least one later one; "
+            f"{ds.path} has {ds.info.n_frames} frames"
+        )
+    trajs = _balanced(ds.material_index, max_trajectories)
+    rng = np.random.default_rng(seed)
+    videos = np.array([rng.choice(_others_of_class(ds.material_index, k)) for k in trajs])
+    positions = [ds.file[ds.names[k]]["position"][start - c : start + steps + 1] for k in trajs]
+    sizes = [p.shape[1] for p in positions]
+    window = torch.from_numpy(np.concatenate([p[: c + 1] for p in positions], axis=1))
+    window = window.transpose(0, 1).contiguous()  # (N, C + 1, 2)
+    batch = torch.repeat_interleave(torch.arange(len(trajs)), torch.tensor(sizes))
+    material = torch.from_numpy(ds.material_index[trajs])
+    device = _device(model)
+    with evaluating(model):
+        if uses_video(model):
+            encoding = _encode(model, _read_videos(ds, videos, None))
+        else:
+            encoding = model.one_hot(material.to(device))
+        pred, diverged = rollout(
+            model, window.to(device), batch.to(device), encoding, steps, escape=escape
+        )
+    pred = pred.cpu().numpy()
+    frames = np.unique(np.r_[np.arange(0, steps, max(1, int(frame_stride))), steps - 1])
+    bounds = np.cumsum([0, *sizes])
+    curves = np.stack(
+        [
+            metrics.wasserstein_curve(p[c + 1 :][frames], pred[frames, bounds[r] : bounds[r + 1]])
+            for r, p in enumerate(positions)
+        ]
+    )
+    names = [ds.names[k] for k in trajs]
+    animations = [
+        {
+            "name": names[r],
+            "material": MATERIALS[int(material[r])],
+            "true": positions[r][c + 1 :],
+            "pred": pred[:, bounds[r] : bounds[r + 1]],
+        }
+        for r in range(min(keep, len(trajs)))
+    ]
+    dt = float(dm.metadata.get("dt", 0.01))
+    return RolloutResult(
+        model=model.model_name,
+        start=int(start),
+        steps=steps,
+        dt=dt,
+        time=(start + 1 + frames) * dt,
+        curves=curves,
+        material=material.numpy(),
+        names=names,
+        video_trajectory=videos,
+        diverged=diverged.cpu().numpy(),
+        summary=metrics.summarise_rollouts(curves, material.numpy(), max_error),
+        animations=animations,
+    )
+
+
+# --------------------------------------------------------------------------- latent space
+
+
+@dataclass
+class LatentResult:
+    """Encodings of the test videos, their 2-D PCA and per-material KDE contour levels.
+
+    Attributes:
+        encodings: ``(K, P)``; material: ``(K,)`` class index; names: trajectory names.
+        points_2d: ``(K, 2)`` PCA projection; pca: the fitted :class:`sklearn.decomposition.PCA`.
+        levels: ``{material: density level of the quantile contour}`` (NaN: no 2-D KDE).
+        encoding_variance: ``{material: mean per-dimension variance of its encodings}``.
+    """
+
+    model: str
+    encodings: np.ndarray
+    material: np.ndarray
+    names: list[str]
+    points_2d: np.ndarray
+    pca: PCA
+    quantile: float
+    levels: dict[str, float]
+    encoding_variance: dict[str, float]
+
+
+def latent_space(
+    model,
+    dm: VideoStateDataModule,
+    split: str = "test",
+    quantile: float = 0.85,
+    grid_size: int = 100,
+) -> LatentResult:
+    """Encodings of all ``split`` videos -> PCA to 2-D -> KDE per material (VDGNS only)."""
+    _require_video(model, "the latent space")
+    ds = dm.dataset(split)
+    enc = encode_videos(model, ds)
+    points, pca = metrics.pca_2d(enc)
+    grid = metrics.kde_grid(points, n=grid_size)
+    names = np.array([MATERIALS[i] for i in ds.material_index])
+    levels, variance = {}, {}
+    for m in _materials_present(ds.material_index):
+        try:
+            levels[m] = metrics.kde_levels(points[names == m], grid, quantile)[1]
+        except ValueError:  # fewer than 3 videos, or on a line: no 2-D density
+            levels[m] = float("nan")
+        variance[m] = metrics.encoding_variance(enc[names == m])
+    return LatentResult(
+        model=model.model_name,
+        encodings=enc,
+        material=ds.material_index.copy(),
+        names=list(ds.names),
+        points_2d=points,
+        pca=pca,
+        quantile=quantile,
+        levels=levels,
+        encoding_variance=variance,
+    )
+
+
+# --------------------------------------------------------------------------- silhouette
+
+
+@dataclass
+class SilhouetteResult:
+    """Silhouette score of the encodings (labels: material) per video length in frames."""
+
+    model: str
+    fps: float
+    scores: dict[int, float]
+
+
+def silhouette_vs_length(
+    model,
+    dm: VideoStateDataModule,
+    lengths: Sequence[int] = VIDEO_LENGTHS,
+    split: str = "test",
+) -> SilhouetteResult:
+    """Silhouette score of the encodings of the videos cut to their first ``L`` frames.
+
+    The encoder's LSTM is causal, so a cut video gives the encoding at frame L of the whole
+    one. Lengths longer than the stored videos are left out (VDGNS only).
+    """
+    _require_video(model, "the silhouette study")
+    ds = dm.dataset(split)
+    n_video = ds.info.n_video_frames
+    keep = sorted({int(L) for L in lengths if 1 <= int(L) <= n_video})
+    if not keep:
+        raise ValueError(f"no video length in {list(lengths)} fits videos of {n_video} frames")
+    with evaluating(model):
+        videos = _read_videos(ds, range(ds.n_traj), max(keep))
+        by_length = {L: _encode(model, videos[:, :L]).cpu().double().numpy() for L in keep}
+    fps = float(dm.metadata.get("video", {}).get("fps", 20.0))
+    scores = metrics.silhouette_by_length(by_length, ds.material_index)
+    return SilhouetteResult(model=model.model_name, fps=fps, scores=scores)
+
+
+# --------------------------------------------------------------------------- linearity
+
+
+@dataclass
+class LinearityResult:
+    """R^2 of the model's predictions along interpolations between material mean encodings.
+
+    Attributes:
+        materials: the K materials (rows and columns of ``r2``).
+        r2: ``(K, K)`` symmetric, ones on the diagonal.
+        mean_encodings: ``(K, P)``.
+    """
+
+    model: str
+    materials: list[str]
+    r2: np.ndarray
+    mean_encodings: np.ndarray
+    n_interp: int
+    endpoints: bool
+    n_states: int
+
+    def off_diagonal(self) -> np.ndarray:
+        return self.r2[~np.eye(len(self.r2), dtype=bool)]
+
+
+def linearity(
+    model,
+    dm: VideoStateDataModule,
+    n_interp: int = 10,
+    n_states: int = 16,
+    seed: int = 0,
+    endpoints: bool = False,
+    split: str = "test",
+) -> LinearityResult:
+    """:func:`vdgns.metrics.linearity_r2` on ``n_states`` fixed random states of ``split``.
+
+    Mean encoding per material over the split's videos; ``n_interp`` encodings between every
+    pair (``endpoints=False``: the interior points, the paper's "10 intermediate encodings");
+    every encoding is fed to all evaluation states at once (VDGNS only).
+    """
+    _require_video(model, "the linearity study")
+    ds = dm.dataset(split)
+    enc = encode_videos(model, ds)
+    materials = _materials_present(ds.material_index)
+    means = np.stack([enc[ds.material_index == MATERIALS.index(m)].mean(0) for m in materials])
+    rng = np.random.default_rng(seed)
+    states = np.sort(rng.choice(len(ds), min(n_states, len(ds)), replace=False))
+    videos = np.zeros(len(states), dtype=int)  # unused: P is set by hand
+    _, raw = next(_state_batches(ds, states, videos, max_nodes=np.iinfo(np.int64).max))
+    device = _device(model)
+    batch = dm.make_batch(_to(raw, device))
+
+    def predict(e: np.ndarray) -> np.ndarray:
+        p = torch.as_tensor(e, dtype=torch.float32, device=device).expand(batch.num_states, -1)
+        return model.predict_acceleration(batch.graph, p).double().cpu().numpy()
+
+    with evaluating(model):
+        r2 = metrics.linearity_r2(predict, means, n_interp=n_interp, endpoints=endpoints)
+    return LinearityResult(
+        model=model.model_name,
+        materials=materials,
+        r2=r2,
+        mean_encodings=means,
+        n_interp=int(n_interp),
+        endpoints=bool(endpoints),
+        n_states=len(states),
+    )
+
+
+# --------------------------------------------------------------------------- friction sweep
+
+
+@dataclass
+class FrictionResult:
+    """One-step MSE per friction angle of the sweep split (and, VDGNS, the sweep encodings).
+
+    Attributes:
+        angles: ``(A,)`` friction angles in degrees; mean, std, ci95, count: ``(A,)`` per angle.
+        mse, sample_angle: ``(S,)`` per state.
+        encodings: ``(K, P)`` sweep video encodings, video_angle ``(K,)``, points_2d ``(K, 2)``
+            projected into the PCA plane of the test videos (reference_points ``(K_t, 2)``,
+            reference_material ``(K_t,)``); all None for the baseline.
+    """
+
+    model: str
+    angles: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    ci95: np.ndarray
+    count: np.ndarray
+    mse: np.ndarray
+    sample_angle: np.ndarray
+    encodings: np.ndarray | None = None
+    video_angle: np.ndarray | None = None
+    points_2d: np.ndarray | None = None
+    reference_points: np.ndarray | None = None
+    reference_material: np.ndarray | None = None
+
+
+def friction_sweep(
+    model,
+    dm: VideoStateDataModule,
+    state_stride: int = 1,
+    seed: int = 0,
+    split: str = "sweep",
+    reference_split: str = "test",
+    max_nodes: int = MAX_NODES,
+) -> FrictionResult:
+    """One-step MSE per friction angle on the ``sweep`` split (sand, 0 -> 45 degrees).
+
+    VDGNS: each state is paired with the video of another trajectory of the same angle (its
+    own when the angle has one trajectory), and the sweep videos' encodings are projected into
+    the PCA plane of the ``reference_split`` videos. Baseline: P is the sand one-hot for every
+    angle, since it cannot be told the angle.
+    """
+    ds = dm.dataset(split, state_stride)
+    angle = np.round(ds.friction_angle, 6)
+    states = np.arange(len(ds))
+    traj = states // len(ds.frames)
+    rng = np.random.default_rng(seed)
+    pick = [_others_of_class(angle, k) for k in range(ds.n_traj)]
+    videos = np.array([rng.choice(pick[k]) for k in traj])
+    with evaluating(model):
+        table = _video_table(model, ds)
+        mse = _state_mse(model, dm, ds, states, videos, table, None, seed, max_nodes)
+    angles, mean, std = metrics.friction_sweep_mse(mse, angle[traj])
+    count = np.array([(angle[traj] == a).sum() for a in angles])
+    ci95 = np.array([metrics.ci95_halfwidth(s, n) for s, n in zip(std, count)], dtype=float)
+    result = FrictionResult(
+        model=model.model_name,
+        angles=angles,
+        mean=mean,
+        std=std,
+        ci95=ci95,
+        count=count,
+        mse=mse,
+        sample_angle=angle[traj],
+    )
+    if table is not None:
+        ref = dm.dataset(reference_split)
+        ref_enc = encode_videos(model, ref)
+        result.encodings = table.cpu().double().numpy()
+        result.video_angle = angle
+        result.reference_points, pca = metrics.pca_2d(ref_enc)
+        result.points_2d = pca.transform(result.encodings)
+        result.reference_material = ref.material_index.copy()
+    return result

@@ -1,0 +1,684 @@
+"""``python -m vdgns.simulate``: the paper's promise - simulate a material you have only filmed.
+
+Loads a trained VDGNS model from MLflow, infers the physical encoding P of a short video with its
+VideoEncoder, and rolls the GNS out from an initial state of your choice::
+
+    python -m vdgns.simulate --run-id ID --video clip.gif --disc 0.5 0.6 0.2 --seconds 3
+    python -m vdgns.simulate --run-id ID --test-video 3 --test-state 5 --out outputs/traj.npz
+
+The video: ``--video FILE`` (``.npy``/``.npz`` array (F, H, W, 3) uint8, ``.gif``, or ``.mp4``
+etc. when ``imageio[ffmpeg]`` or ``opencv-python`` is installed) or ``--test-video K``, the video
+of test trajectory K of the run's data set. A video that is grey, RGBA, channels-first, float or
+of another (near-square) size is converted to (F, 64, 64, 3) uint8, and every conversion is
+printed. The initial state: ``--disc CX CY R``, a disc of particles at rest sampled as the data
+generator samples them (:func:`data_gen.mpm.make_disc`), or ``--test-state K``, test trajectory
+K at t = 1 s (where the evaluation's rollouts start; its true future is stored alongside).
+
+A baseline run takes no video: its P is the one-hot class of ``--material`` (or of the test
+trajectory given). Writes the trajectory (``.h5`` or ``.npz``: ``positions`` (T, N, 2) of the
+predicted frames, ``time`` (T,) in s after the start, ``initial_window`` (C + 1, N, 2),
+``encoding`` (P,), the ``video`` used, its source and conversions) and a GIF: the video, the
+prediction and, for a test state, the truth, side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vdgns import tracking
+from vdgns.errors import UsageError
+from vdgns.schema import MATERIALS, VIDEO_SIZE
+
+#: The test state starts at t = 1 s, like the evaluation's rollouts.
+START_TIME = 1.0
+DEFAULT_OUT = Path("outputs/simulation.h5")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+#: Aspect ratios up to this are stretched to a square; wider frames must be cropped first.
+MAX_ASPECT = 1.25
+#: Frames smaller than this are not blown up to 64 x 64.
+MIN_SIDE = 16
+
+
+class SimulationError(UsageError):
+    """A bad video, initial state or option of ``vdgns.simulate``; the message says the fix."""
+
+
+# --------------------------------------------------------------------------- videos
+
+
+def read_video_file(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """The frames stored in ``path`` as an array (not yet checked) and notes about reading it."""
+    path = Path(path)
+    if not path.is_file():
+        raise SimulationError(f"--video {path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        try:
+            return np.load(path, allow_pickle=False), []
+        except ValueError as e:
+            raise SimulationError(f"--video {path} is not a plain numpy array ({e})") from None
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            keys = list(z.keys())
+            if "video" in keys or len(keys) == 1:
+                return z["video" if "video" in keys else keys[0]], []
+        raise SimulationError(f"--video {path}: an .npz needs an array 'video' (has {keys})")
+    if suffix in (".gif", ".png", ".webp"):
+        return _read_animation(path)
+    if suffix in VIDEO_SUFFIXES:
+        return _read_movie(path), []
+    raise SimulationError(
+        f"--video {path}: unknown format {suffix!r}; give a .npy/.npz array (F, H, W, 3), "
+        f"a .gif, or a movie ({', '.join(VIDEO_SUFFIXES)}) with imageio-ffmpeg installed"
+    )
+
+
+def _read_animation(path: Path) -> tuple[np.ndarray, list[str]]:
+    from PIL import Image, ImageSequence, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            frames, durations = [], []
+            for frame in ImageSequence.Iterator(im):
+                frames.append(np.asarray(frame.convert("RGB")))
+                durations.append(frame.info.get("duration", 0))
+    except (UnidentifiedImageError, OSError) as e:
+        raise SimulationError(f"--video {path} cannot be read as an image file ({e})") from None
+    notes = []
+    ms = [d for d in durations if d]
+    if ms and abs(np.median(ms) - 50) > 5:
+        notes.append(
+            f"{path.name} plays at {1000 / np.median(ms):.0f} fps; the training videos are 20 fps "
+            f"(its frames are used as they are)"
+        )
+    return np.stack(frames), notes
+
+
+def _read_movie(path: Path) -> np.ndarray:
+    try:
+        import imageio.v3 as iio
+
+        return np.asarray(iio.imread(path))
+    except ImportError:
+        pass
+    try:
+        import cv2
+    except ImportError:
+        raise SimulationError(
+            f"--video {path}: reading {path.suffix} needs a video decoder and none is installed: "
+            f"`pip install imageio imageio-ffmpeg` (or opencv-python), or convert it first, e.g. "
+            f"`ffmpeg -i {path.name} -vf scale=64:64 -r 20 clip.gif`"
+        ) from None
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    ok, frame = cap.read()
+    while ok:
+        frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        ok, frame = cap.read()
+    cap.release()
+    if not frames:
+        raise SimulationError(f"--video {path}: OpenCV read no frames from it")
+    return np.stack(frames)
+
+
+def to_model_video(
+    video: np.ndarray, name: str = "video", size: int = VIDEO_SIZE
+) -> tuple[np.ndarray, list[str]]:
+    """Check and convert frames to the encoder's ``(F, size, size, 3)`` uint8.
+
+    Accepts ``(F, H, W)`` grey, ``(F, H, W, C)`` with C in 1 (grey), 2 (grey + alpha), 3, 4
+    (RGBA), channels-first ``(F, C, H, W)``, uint8/integer 0..255 or float in [0, 1] / [0, 255],
+    and near-square frames of another size (resized). Returns the video and one note per
+    conversion made; raises :class:`SimulationError` for anything else.
+    """
+    a = np.asarray(video)
+    notes: list[str] = []
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise SimulationError(f"{name}: frames must be numbers, got an array of dtype {a.dtype}")
+    expect = "(F, H, W, 3) frames (or (F, H, W) grey)"
+    if a.ndim == 3 and a.shape[-1] in (3, 4) and min(a.shape[:2]) >= 8:
+        raise SimulationError(
+            f"{name} has shape {a.shape}: that is one image (H, W, C), not a video; "
+            f"a video is {expect}, e.g. np.stack(frames)"
+        )
+    if a.ndim == 3:
+        a = a[..., None]
+        notes.append(f"grey frames {video.shape[1:]} -> RGB")
+    elif a.ndim == 4 and a.shape[-1] not in (1, 2, 3, 4) and a.shape[1] in (1, 3, 4):
+        a = np.moveaxis(a, 1, -1)
+        notes.append(f"channels first {video.shape} -> channels last {a.shape}")
+    if a.ndim != 4 or a.shape[-1] not in (1, 2, 3, 4):
+        raise SimulationError(f"{name} has shape {tuple(np.shape(video))}; expected {expect}")
+    f, h, w, c = a.shape
+    if f == 0:
+        raise SimulationError(f"{name} has no frames (shape {a.shape})")
+    if h == 0 or w == 0:
+        raise SimulationError(f"{name} has empty frames (shape {a.shape})")
+    if c == 1:
+        a = np.repeat(a, 3, axis=-1)
+        if not notes:
+            notes.append("grey frames -> RGB")
+    elif c == 2:
+        a = np.repeat(a[..., :1], 3, axis=-1)
+        notes.append("grey + alpha -> RGB (alpha dropped)")
+    elif c == 4:
+        a = a[..., :3]
+        notes.append("RGBA -> RGB (alpha dropped)")
+    a = _to_uint8(a, name, notes)
+    if (h, w) != (size, size):
+        a = _resize(a, size, name, notes)
+    return np.ascontiguousarray(a), notes
+
+
+def _to_uint8(a: np.ndarray, name: str, notes: list[str]) -> np.ndarray:
+    if a.dtype == np.uint8:
+        return a
+    if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+        raise SimulationError(f"{name} holds NaN or infinite values")
+    lo, hi = float(a.min()), float(a.max())
+    if np.issubdtype(a.dtype, np.floating) and lo >= 0 and hi <= 1:
+        notes.append(f"{a.dtype} values in [0, 1] -> uint8 0..255")
+        return np.round(a * 255).astype(np.uint8)
+    if lo >= 0 and hi <= 255:
+        notes.append(f"{a.dtype} values in [0, 255] -> uint8")
+        return np.round(a).astype(np.uint8)
+    raise SimulationError(
+        f"{name} has {a.dtype} values in [{lo:g}, {hi:g}]; expected uint8 0..255 or float in "
+        f"[0, 1]: rescale it first"
+    )
+
+
+def _resize(a: np.ndarray, size: int, name: str, notes: list[str]) -> np.ndarray:
+    from PIL import Image
+
+    h, w = a.shape[1:3]
+    aspect = max(h, w) / min(h, w)
+    if aspect > MAX_ASPECT:
+        raise SimulationError(
+            f"{name} has {w}x{h} frames (aspect ratio {aspect:.2f}); the encoder sees the square "
+            f"box as {size}x{size}: crop the frames to the box first (e.g. `ffmpeg -vf "
+            f"crop=ih:ih,scale={size}:{size}`)"
+        )
+    if min(h, w) < MIN_SIDE:
+        raise SimulationError(
+            f"{name} has {w}x{h} frames, too small to blow up to {size}x{size} safely"
+        )
+    out = np.stack(
+        [np.asarray(Image.fromarray(f).resize((size, size), Image.Resampling.LANCZOS)) for f in a]
+    )
+    stretched = f" (aspect {aspect:.2f} stretched to square)" if aspect > 1.0 else ""
+    notes.append(f"resized {w}x{h} -> {size}x{size}{stretched}")
+    return out
+
+
+# --------------------------------------------------------------------------- the run
+
+
+@dataclass
+class TrainedRun:
+    """A trained model and what its run knows about its data set."""
+
+    run_id: str
+    model: object  # vdgns.modules.Simulator
+    model_name: str
+    params: dict[str, str]
+    tags: dict[str, str]
+    metadata: dict  # the data set's metadata.json as logged with the run ({} if absent)
+
+    @property
+    def history(self) -> int:
+        return int(self.model.hparams.history)
+
+    @property
+    def dt(self) -> float:
+        return float(self.metadata.get("dt", 0.01))
+
+    def data_root(self, override: str | None = None) -> Path:
+        from vdgns.data import resolve_root
+
+        root = override or self.params.get("data.root")
+        if not root:
+            raise SimulationError(
+                f"run {self.run_id} records no data.root: pass --data-root DIR (the folder of "
+                f"its data set) for --test-video / --test-state"
+            )
+        return resolve_root(root)
+
+    def video_frames(self) -> int | None:
+        v = self.params.get("data.video_frames")
+        return int(v) if v not in (None, "", "None", "null") else None
+
+
+def load_trained_run(uri: str, run_id: str, device: str = "cpu") -> TrainedRun:
+    """Load ``runs:/<run_id>/model`` and the run's data set metadata."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    run = tracking.get_run(uri, run_id)
+    mlflow.set_tracking_uri(uri)
+    try:
+        model = mlflow.pytorch.load_model(f"runs:/{run_id}/model", map_location=device)
+    except (MlflowException, OSError) as e:
+        raise tracking.TrackingError(
+            f"run {run_id} has no loadable model 'model' ({str(e).splitlines()[0]}); only runs "
+            f"of `python -m vdgns.fit` that finished training log one"
+        ) from None
+    model.to(device).eval()
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    metadata = {}
+    if "metadata.json" in {a.path for a in client.list_artifacts(run_id)}:
+        with tempfile.TemporaryDirectory() as tmp:
+            metadata = json.loads(
+                Path(client.download_artifacts(run_id, "metadata.json", tmp)).read_text()
+            )
+    name = str(getattr(model, "model_name", run.data.tags.get("model", "?")))
+    return TrainedRun(run_id, model, name, dict(run.data.params), dict(run.data.tags), metadata)
+
+
+def _test_file(trained: TrainedRun, data_root: str | None):
+    """The run's test split, validated, and a clear error when it is not there."""
+    from vdgns import schema
+
+    root = trained.data_root(data_root)
+    path = schema.split_path(root, "test")
+    if not path.exists():
+        raise SimulationError(
+            f"{path} does not exist: --test-video / --test-state read the test split of the "
+            f"run's data set; pass --data-root DIR or {schema.REGENERATE}"
+        )
+    info = schema.validate(path)
+    run_hash, data_meta = trained.tags.get("dataset_hash"), schema.load_metadata(root)
+    if run_hash and str(data_meta.get("dataset_hash")) != run_hash:
+        print(
+            f"WARNING: {root} has dataset_hash {data_meta.get('dataset_hash')}, the run was "
+            f"trained on {run_hash}",
+            file=sys.stderr,
+        )
+    return info
+
+
+def _check_index(k: int, info, flag: str) -> str:
+    n = len(info.names)
+    if not 0 <= k < n:
+        raise SimulationError(
+            f"{flag} {k} is out of range: {info.path} holds {n} test trajectories (0..{n - 1})"
+        )
+    return info.names[k]
+
+
+def test_video(trained: TrainedRun, k: int, data_root: str | None) -> tuple[np.ndarray, str, str]:
+    """Video (F, 64, 64, 3) uint8 of test trajectory ``k`` (the frames the model trained on)."""
+    import h5py
+
+    info = _test_file(trained, data_root)
+    name = _check_index(k, info, "--test-video")
+    with h5py.File(info.path, "r") as f:
+        video = f[name]["video"][: trained.video_frames()]
+    return video, f"{info.path}:{name}/video", info.materials[k]
+
+
+def test_state(
+    trained: TrainedRun, k: int, data_root: str | None, n_steps: int
+) -> tuple[np.ndarray, np.ndarray, str, str]:
+    """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
+    import h5py
+
+    info = _test_file(trained, data_root)
+    name = _check_index(k, info, "--test-state")
+    t0, c = round(START_TIME / trained.dt), trained.history
+    with h5py.File(info.path, "r") as f:
+        pos = f[name]["position"]
+        if t0 + 1 >= pos.shape[0]:
+            raise SimulationError(f"{info.path}: {name} has only {pos.shape[0]} frames")
+        window = np.asarray(pos[t0 - c : t0 + 1]).transpose(1, 0, 2)
+        truth = np.asarray(pos[t0 + 1 : t0 + 1 + n_steps])
+    return window, truth, f"{info.path}:{name} at t = {START_TIME:g} s", info.materials[k]
+
+
+def disc_state(
+    trained: TrainedRun, centre: tuple[float, float], radius: float, material: str, seed: int = 0
+) -> np.ndarray:
+    """Window (N, C + 1, 2): a disc sampled like the data generator's, at rest (C + 1 equal frames)."""
+    from data_gen.mpm import MPMConfig, make_disc
+
+    solver = dict(trained.metadata.get("config", {}).get("solver", {}))
+    cfg = MPMConfig(**solver)
+    bounds = np.asarray(trained.model.stats.bounds, dtype=float)
+    cx, cy = centre
+    if radius <= 0:
+        raise SimulationError(f"--disc radius {radius:g} must be positive")
+    (x0, x1), (y0, y1) = bounds
+    if cx - radius < x0 or cx + radius > x1 or cy - radius < y0 or cy + radius > y1:
+        raise SimulationError(
+            f"--disc {cx:g} {cy:g} {radius:g} leaves the box: the walls are at x in [{x0:g}, "
+            f"{x1:g}], y in [{y0:g}, {y1:g}]; move the centre or shrink the radius"
+        )
+    disc = make_disc(np.random.default_rng(seed), cfg, material, (cx, cy), radius)
+    if len(disc.positions) == 0:
+        raise SimulationError(f"--disc radius {radius:g} is too small to hold a particle")
+    if radius < cfg.r_min or radius > 0.6:
+        print(
+            f"note: radius {radius:g} is outside the training discs' {cfg.r_min:g}..0.6",
+            file=sys.stderr,
+        )
+    return np.repeat(disc.positions[:, None], trained.history + 1, axis=1)
+
+
+# --------------------------------------------------------------------------- simulating
+
+
+@dataclass
+class Simulation:
+    """A rollout and where its inputs came from (what :func:`write_trajectory` stores)."""
+
+    positions: np.ndarray  # (T, N, 2) predicted frames x_{t+1} .. x_{t+T}; NaN after divergence
+    time: np.ndarray  # (T,) seconds after the initial state
+    initial_window: np.ndarray  # (C + 1, N, 2)
+    encoding: np.ndarray  # (P,)
+    video: np.ndarray | None  # (F, 64, 64, 3) uint8 fed to the encoder (None: baseline)
+    video_source: str
+    state_source: str
+    run_id: str
+    model_name: str
+    material: str | None = None
+    truth: np.ndarray | None = None  # (T', N, 2), T' <= T, for a test state
+    error: np.ndarray | None = None  # (T',) Wasserstein-1 distance to the truth (box units)
+    video_notes: list[str] = field(default_factory=list)
+
+    @property
+    def diverged_frame(self) -> int:
+        """Index of the first non-finite predicted frame, -1 when the rollout stayed finite."""
+        bad = ~np.isfinite(self.positions).all(axis=(1, 2))
+        return int(np.argmax(bad)) if bad.any() else -1
+
+
+def encode(trained: TrainedRun, video: np.ndarray | None, material: str | None) -> np.ndarray:
+    """Physical encoding P (P,): the VideoEncoder's for VDGNS, the one-hot class for the baseline."""
+    import torch
+
+    model = trained.model
+    with torch.no_grad():
+        if trained.model_name == "baseline":
+            index = torch.tensor([MATERIALS.index(material)], device=model.device)
+            return model.one_hot(index)[0].cpu().numpy()
+        frames = torch.from_numpy(video)[None].to(model.device)
+        return model.encode_video(frames)[0].cpu().numpy()
+
+
+def roll(trained: TrainedRun, window: np.ndarray, encoding: np.ndarray, n_steps: int, chunk: int = 25):
+    """(n_steps, N, 2) predicted positions; stops early (NaN after) once the state diverged."""
+    import torch
+
+    from vdgns.rollout import rollout
+
+    model = trained.model
+    w = torch.as_tensor(window, dtype=torch.float32, device=model.device)
+    batch = torch.zeros(len(w), dtype=torch.long, device=model.device)
+    enc = torch.as_tensor(encoding, dtype=torch.float32, device=model.device)[None]
+    out = np.full((n_steps, len(w), 2), np.nan, dtype=np.float32)
+    done = 0
+    while done < n_steps:
+        k = min(chunk, n_steps - done)
+        pos, diverged = rollout(model, w, batch, enc, k)
+        out[done : done + k] = pos.cpu().numpy()
+        done += k
+        if bool(diverged.any()):
+            break
+        w = torch.cat([w, pos.transpose(0, 1)], dim=1)[:, -w.shape[1] :]
+    return out
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def write_trajectory(path: str | Path, sim: Simulation) -> Path:
+    """``.h5`` (datasets + attributes) or ``.npz`` with the arrays and the provenance."""
+    from vdgns.version import code_version
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "positions": sim.positions,
+        "time": sim.time,
+        "initial_window": sim.initial_window.transpose(1, 0, 2),
+        "encoding": sim.encoding,
+    }
+    if sim.video is not None:
+        arrays["video"] = sim.video
+    if sim.truth is not None:
+        arrays["true_positions"] = sim.truth
+        arrays["error"] = sim.error
+    info = {
+        "run_id": sim.run_id,
+        "model": sim.model_name,
+        "video_source": sim.video_source,
+        "video_notes": "; ".join(sim.video_notes),
+        "state_source": sim.state_source,
+        "material": sim.material or "",
+        "diverged_frame": sim.diverged_frame,
+        "code_version": code_version(),
+    }
+    if path.suffix == ".npz":
+        np.savez_compressed(path, **arrays, **{k: np.asarray(v) for k, v in info.items()})
+    elif path.suffix in (".h5", ".hdf5"):
+        import h5py
+
+        with h5py.File(path, "w") as f:
+            for k, v in arrays.items():
+                f.create_dataset(k, data=v, compression="gzip" if v.ndim > 1 else None)
+            f.attrs.update(info)
+    else:
+        raise SimulationError(f"--out {path}: write .h5 or .npz")
+    return path
+
+
+def _draw_particles(draw, xy: np.ndarray, box: np.ndarray, size: int, x_off: int, colour) -> None:
+    (x0, x1), (y0, y1) = box
+    r = max(1.0, size / 100)
+    for x, y in xy[np.isfinite(xy).all(axis=1)]:
+        u = x_off + (x - x0) / (x1 - x0) * (size - 1)
+        v = (1.0 - (y - y0) / (y1 - y0)) * (size - 1)  # row 0 = top of the box
+        draw.ellipse([u - r, v - r, u + r, v + r], fill=colour)
+
+
+def write_animation(
+    path: str | Path, sim: Simulation, bounds: np.ndarray, stride: int = 5, size: int = 160
+) -> Path:
+    """GIF, real time at stride 5 (20 fps): the video (looped), the prediction, the truth."""
+    from PIL import Image, ImageDraw
+
+    from vdgns.plots import material_colour
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    colour = material_colour(sim.material) if sim.material else "#000000"
+    rgb = tuple(int(colour.lstrip("#")[i : i + 2], 16) for i in (0, 2, 4))
+    panels = (["video"] if sim.video is not None else []) + ["predicted"]
+    panels += ["true"] if sim.truth is not None else []
+    gap = 4
+    box = np.array([[0.0, 1.0], [0.0, 1.0]])  # draw the whole unit square, walls inside it
+    frames = []
+    for j, f in enumerate(range(0, len(sim.positions), stride)):
+        img = Image.new("RGB", (len(panels) * (size + gap) - gap, size + 14), "white")
+        draw = ImageDraw.Draw(img)
+        for p, name in enumerate(panels):
+            x_off = p * (size + gap)
+            if name == "video":
+                frame = Image.fromarray(sim.video[j % len(sim.video)]).resize((size, size))
+                img.paste(frame, (x_off, 0))
+            else:
+                (x0, x1), (y0, y1) = (bounds - box[:, :1]) / (box[:, 1:] - box[:, :1]) * (size - 1)
+                draw.rectangle([x_off + x0, size - 1 - y1, x_off + x1, size - 1 - y0], outline="grey")
+                data = sim.positions if name == "predicted" else sim.truth
+                if f < len(data):
+                    _draw_particles(draw, data[f], box, size, x_off, rgb)
+            draw.text((x_off + 3, size + 1), name, fill=(60, 60, 60))
+        draw.text((img.width - 48, size + 1), f"{sim.time[f]:.2f} s", fill=(60, 60, 60))
+        frames.append(img)
+    frames[0].save(
+        path, save_all=True, append_images=frames[1:], duration=50, loop=0, optimize=False
+    )
+    return path
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m vdgns.simulate",
+        description="Simulate the material of a video with a trained VDGNS model (MLflow run).",
+    )
+    p.add_argument("--run-id", required=True, help="MLflow run of `python -m vdgns.fit`")
+    v = p.add_mutually_exclusive_group()
+    v.add_argument("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
+    v.add_argument("--test-video", type=int, metavar="K", help="the video of test trajectory K")
+    s = p.add_mutually_exclusive_group(required=True)
+    s.add_argument(
+        "--disc", type=float, nargs=3, metavar=("CX", "CY", "R"), help="a disc at rest (box units)"
+    )
+    s.add_argument("--test-state", type=int, metavar="K", help="test trajectory K at t = 1 s")
+    p.add_argument(
+        "--material",
+        choices=MATERIALS,
+        help="the baseline's one-hot class; for VDGNS only a label (colours, the output file)",
+    )
+    p.add_argument("--seconds", type=float, default=3.0, help="simulated time (default 3 s)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})")
+    p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
+    p.add_argument("--data-root", default=None, help="data set of --test-* (default: the run's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    p.add_argument(
+        "--tracking-uri",
+        default=None,
+        help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
+    )
+    return p
+
+
+def simulate(args: argparse.Namespace) -> Simulation:
+    """Everything but the writing: load, read the video, build the state, encode, roll out."""
+    from vdgns.metrics import wasserstein_curve
+
+    if args.out.suffix not in (".h5", ".hdf5", ".npz"):
+        raise SimulationError(f"--out {args.out}: write .h5 or .npz")
+    if not args.seconds > 0:
+        raise SimulationError(f"--seconds {args.seconds:g} must be positive")
+    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    tracking.check_reachable(uri)
+    trained = load_trained_run(uri, args.run_id, args.device)
+    n_steps = max(1, round(args.seconds / trained.dt))
+    baseline = trained.model_name == "baseline"
+
+    if args.test_state is not None:
+        window, truth, state_source, state_material = test_state(
+            trained, args.test_state, args.data_root, n_steps
+        )
+    else:
+        truth, state_material = None, None
+
+    video, notes, video_material = None, [], None
+    if baseline:
+        material = args.material or state_material
+        if args.test_video is not None and material is None:
+            material = test_video(trained, args.test_video, args.data_root)[2]
+        if material is None:
+            raise SimulationError(
+                f"run {args.run_id} is a baseline run: it takes no video, only the material "
+                f"class: add --material {{{','.join(MATERIALS)}}} (or simulate with a VDGNS run)"
+            )
+        if args.video is not None or args.test_video is not None:
+            print("note: a baseline run ignores the video; P = one-hot of", material)
+        video_source = f"one-hot {material}"
+    else:
+        if args.video is None and args.test_video is None:
+            raise SimulationError(
+                "a VDGNS run infers the material from a video: add --video FILE or --test-video K"
+            )
+        if args.video is not None:
+            raw, notes = read_video_file(args.video)
+            video_source = str(args.video)
+        else:
+            raw, video_source, video_material = test_video(
+                trained, args.test_video, args.data_root
+            )
+        video, conversions = to_model_video(raw, name=video_source)
+        notes += conversions
+        trained_frames = trained.video_frames() or trained.metadata.get("video", {}).get("n_frames")
+        if trained_frames and len(video) != int(trained_frames):
+            notes.append(
+                f"{len(video)} frames; the model was trained on {trained_frames}-frame videos"
+            )
+        material = args.material or video_material or state_material
+
+    if args.disc is not None:
+        cx, cy, r = args.disc
+        window = disc_state(trained, (cx, cy), r, material or "water", args.seed)
+        state_source = f"disc centre ({cx:g}, {cy:g}) radius {r:g}, at rest, seed {args.seed}"
+
+    encoding = encode(trained, video, material)
+    positions = roll(trained, window, encoding, n_steps)
+    error = None
+    if truth is not None:
+        error = wasserstein_curve(truth, positions[: len(truth)])
+    return Simulation(
+        positions=positions,
+        time=trained.dt * np.arange(1, n_steps + 1),
+        initial_window=window,
+        encoding=encoding,
+        video=video,
+        video_source=video_source,
+        state_source=state_source,
+        run_id=args.run_id,
+        model_name=trained.model_name,
+        material=material,
+        truth=truth,
+        error=error,
+        video_notes=notes,
+    ), trained
+
+
+def main(argv: list[str] | None = None) -> Simulation:
+    """Simulate, write the trajectory and the GIF, print what was done; returns the simulation."""
+    args = _parser().parse_args(argv)
+    sim, trained = simulate(args)
+    n = sim.positions.shape[1]
+    print(f"model:    {trained.model_name} run {sim.run_id}")
+    print(f"video:    {sim.video_source}" + (f" ({len(sim.video)} frames)" if sim.video is not None else ""))
+    for note in sim.video_notes:
+        print(f"  converted: {note}" if "->" in note else f"  note: {note}")
+    print(f"encoding: P = {np.array2string(sim.encoding, precision=3)}")
+    print(f"state:    {sim.state_source}, {n} particles")
+    t = len(sim.positions)
+    d = sim.diverged_frame
+    status = "stayed finite and in the box" if d < 0 else f"DIVERGED at t = {sim.time[d]:.2f} s"
+    print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}")
+    if sim.error is not None and len(sim.error):
+        print(f"error:    Wasserstein-1 to the truth at t = {sim.time[len(sim.error) - 1]:.2f} s: "
+              f"{sim.error[-1]:.4f} box units")
+    out = write_trajectory(args.out, sim)
+    bounds = np.asarray(trained.model.stats.bounds, dtype=float)
+    gif = write_animation(args.gif or args.out.with_suffix(".gif"), sim, bounds)
+    print(f"wrote:    {out}\n          {gif}")
+    return sim
+
+
+def cli_main(argv: list[str] | None = None) -> int:
+    """``main`` with user errors as one line on stderr and exit status 2."""
+    from vdgns.errors import friendly
+
+    with friendly():
+        main(argv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())
