@@ -12,7 +12,7 @@ PORT ?= 5000
 ARGS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install data fit demo paper ui mlflow-server test test-slow lint format bench bench-data clean
+.PHONY: help install data fit demo paper ui mlflow-server test test-slow lint format bench bench-data bench-gpu clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -71,6 +71,9 @@ format: install ## ruff format and autofix
 
 bench-data: install ## time the paper data set end to end against one trajectory per launch
 	$(BIN)/python -m data_gen.bench $(ARGS)
+
+bench-gpu: install ## on a CUDA machine: GPU training/rollout speed beside the CPU, Taichi on CUDA
+	$(BIN)/python -m vdgns.bench_gpu $(ARGS)
 
 clean: ## remove caches (never data/, mlflow.db or checkpoints)
 	rm -rf .pytest_cache .ruff_cache build *.egg-info

@@ -159,10 +159,10 @@ def _backgrounds(directory, size):
     return _BACKGROUNDS[key]
 
 
-def _worker_init() -> None:
+def _worker_init(arch: str = "cpu") -> None:
     from data_gen import mpm
 
-    mpm.init_taichi("cpu")
+    mpm.init_taichi(arch)
 
 
 def _run_chunk(args):
@@ -263,7 +263,7 @@ def generate(cfg: dict, shard: tuple[int, int] | None = None, progress: bool = T
     jobs = max(1, min(int(cfg["jobs"]), len(work)))
     bar = tqdm(total=n_traj, unit="traj", desc=f"simulating {cfg['name']}", disable=not progress)
     if jobs == 1:
-        _worker_init()
+        _worker_init(cfg.get("arch", "cpu"))
         results = map(_run_chunk, work)
         for _split, _c, cs, _dt in results:
             counts += cs
@@ -271,7 +271,9 @@ def generate(cfg: dict, shard: tuple[int, int] | None = None, progress: bool = T
     else:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(jobs, initializer=_worker_init) as pool:
+        with mp.get_context("spawn").Pool(
+            jobs, initializer=_worker_init, initargs=(cfg.get("arch", "cpu"),)
+        ) as pool:
             for _split, _c, cs, _dt in pool.imap_unordered(_run_chunk, work):
                 counts += cs
                 bar.update(len(cs))

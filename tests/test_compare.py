@@ -130,7 +130,10 @@ def test_compare_latest_runs(store, capsys):
     check_comparison(store["uri"], new, store["vdgns"], store["baseline"])
     assert new in out and "mlflow ui --backend-store-uri" in out
     assert "One-step MSE [x1e-08] VDGNS" in out
-    v, b = read_one_step(store["uri"], store["vdgns"]), read_one_step(store["uri"], store["baseline"])
+    v, b = (
+        read_one_step(store["uri"], store["vdgns"]),
+        read_one_step(store["uri"], store["baseline"]),
+    )
     # the printed table is in the paper's units (x 1e-8)
     assert f"{v['water']['mean'] / 1e-8:.4g}" in out and f"{b['water']['mean'] / 1e-8:.4g}" in out
     # a comparison run is not a training run: the next default compare still finds the models

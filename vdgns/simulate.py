@@ -313,7 +313,9 @@ def _check_index(k: int, info, flag: str) -> str:
     return info.names[k]
 
 
-def test_video(trained: TrainedRun, k: int, data_root: str | None) -> tuple[np.ndarray, str, str]:
+def read_test_video(
+    trained: TrainedRun, k: int, data_root: str | None
+) -> tuple[np.ndarray, str, str]:
     """Video (F, 64, 64, 3) uint8 of test trajectory ``k`` (the frames the model trained on)."""
     import h5py
 
@@ -324,7 +326,7 @@ def test_video(trained: TrainedRun, k: int, data_root: str | None) -> tuple[np.n
     return video, f"{info.path}:{name}/video", info.materials[k]
 
 
-def test_state(
+def read_test_state(
     trained: TrainedRun, k: int, data_root: str | None, n_steps: int
 ) -> tuple[np.ndarray, np.ndarray, str, str]:
     """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
@@ -412,7 +414,9 @@ def encode(trained: TrainedRun, video: np.ndarray | None, material: str | None) 
         return model.encode_video(frames)[0].cpu().numpy()
 
 
-def roll(trained: TrainedRun, window: np.ndarray, encoding: np.ndarray, n_steps: int, chunk: int = 25):
+def roll(
+    trained: TrainedRun, window: np.ndarray, encoding: np.ndarray, n_steps: int, chunk: int = 25
+):
     """(n_steps, N, 2) predicted positions; stops early (NaN after) once the state diverged."""
     import torch
 
@@ -479,13 +483,9 @@ def write_trajectory(path: str | Path, sim: Simulation) -> Path:
     return path
 
 
-def _draw_particles(draw, xy: np.ndarray, box: np.ndarray, size: int, x_off: int, colour) -> None:
-    (x0, x1), (y0, y1) = box
-    r = max(1.0, size / 100)
-    for x, y in xy[np.isfinite(xy).all(axis=1)]:
-        u = x_off + (x - x0) / (x1 - x0) * (size - 1)
-        v = (1.0 - (y - y0) / (y1 - y0)) * (size - 1)  # row 0 = top of the box
-        draw.ellipse([u - r, v - r, u + r, v + r], fill=colour)
+def _pixels(xy: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Box coordinates (unit square, y up) -> pixel column and row (row 0 = top)."""
+    return xy[..., 0] * (size - 1), (1.0 - xy[..., 1]) * (size - 1)
 
 
 def write_animation(
@@ -498,12 +498,12 @@ def write_animation(
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    colour = material_colour(sim.material) if sim.material else "#000000"
-    rgb = tuple(int(colour.lstrip("#")[i : i + 2], 16) for i in (0, 2, 4))
-    panels = (["video"] if sim.video is not None else []) + ["predicted"]
-    panels += ["true"] if sim.truth is not None else []
-    gap = 4
-    box = np.array([[0.0, 1.0], [0.0, 1.0]])  # draw the whole unit square, walls inside it
+    hex_colour = material_colour(sim.material) if sim.material else "#000000"
+    colour = tuple(int(hex_colour[i : i + 2], 16) for i in (1, 3, 5))
+    panels = ["video"] if sim.video is not None else []
+    panels += ["predicted"] + (["true"] if sim.truth is not None else [])
+    gap, r = 4, max(1.0, size / 100)
+    (wx0, wx1), (wy0, wy1) = _pixels(np.asarray(bounds, dtype=float).T, size)  # the walls
     frames = []
     for j, f in enumerate(range(0, len(sim.positions), stride)):
         img = Image.new("RGB", (len(panels) * (size + gap) - gap, size + 14), "white")
@@ -514,17 +514,16 @@ def write_animation(
                 frame = Image.fromarray(sim.video[j % len(sim.video)]).resize((size, size))
                 img.paste(frame, (x_off, 0))
             else:
-                (x0, x1), (y0, y1) = (bounds - box[:, :1]) / (box[:, 1:] - box[:, :1]) * (size - 1)
-                draw.rectangle([x_off + x0, size - 1 - y1, x_off + x1, size - 1 - y0], outline="grey")
+                draw.rectangle([x_off + wx0, wy1, x_off + wx1, wy0], outline=(160, 160, 160))
                 data = sim.positions if name == "predicted" else sim.truth
                 if f < len(data):
-                    _draw_particles(draw, data[f], box, size, x_off, rgb)
+                    xy = data[f][np.isfinite(data[f]).all(axis=1)]
+                    for u, v in zip(*_pixels(xy, size)):
+                        draw.ellipse([x_off + u - r, v - r, x_off + u + r, v + r], fill=colour)
             draw.text((x_off + 3, size + 1), name, fill=(60, 60, 60))
         draw.text((img.width - 48, size + 1), f"{sim.time[f]:.2f} s", fill=(60, 60, 60))
         frames.append(img)
-    frames[0].save(
-        path, save_all=True, append_images=frames[1:], duration=50, loop=0, optimize=False
-    )
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=50, loop=0)
     return path
 
 
@@ -551,7 +550,9 @@ def _parser() -> argparse.ArgumentParser:
         help="the baseline's one-hot class; for VDGNS only a label (colours, the output file)",
     )
     p.add_argument("--seconds", type=float, default=3.0, help="simulated time (default 3 s)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})")
+    p.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
+    )
     p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
     p.add_argument("--data-root", default=None, help="data set of --test-* (default: the run's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
@@ -564,7 +565,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def simulate(args: argparse.Namespace) -> Simulation:
+def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     """Everything but the writing: load, read the video, build the state, encode, roll out."""
     from vdgns.metrics import wasserstein_curve
 
@@ -579,7 +580,7 @@ def simulate(args: argparse.Namespace) -> Simulation:
     baseline = trained.model_name == "baseline"
 
     if args.test_state is not None:
-        window, truth, state_source, state_material = test_state(
+        window, truth, state_source, state_material = read_test_state(
             trained, args.test_state, args.data_root, n_steps
         )
     else:
@@ -589,7 +590,7 @@ def simulate(args: argparse.Namespace) -> Simulation:
     if baseline:
         material = args.material or state_material
         if args.test_video is not None and material is None:
-            material = test_video(trained, args.test_video, args.data_root)[2]
+            material = read_test_video(trained, args.test_video, args.data_root)[2]
         if material is None:
             raise SimulationError(
                 f"run {args.run_id} is a baseline run: it takes no video, only the material "
@@ -607,7 +608,7 @@ def simulate(args: argparse.Namespace) -> Simulation:
             raw, notes = read_video_file(args.video)
             video_source = str(args.video)
         else:
-            raw, video_source, video_material = test_video(
+            raw, video_source, video_material = read_test_video(
                 trained, args.test_video, args.data_root
             )
         video, conversions = to_model_video(raw, name=video_source)
@@ -652,7 +653,10 @@ def main(argv: list[str] | None = None) -> Simulation:
     sim, trained = simulate(args)
     n = sim.positions.shape[1]
     print(f"model:    {trained.model_name} run {sim.run_id}")
-    print(f"video:    {sim.video_source}" + (f" ({len(sim.video)} frames)" if sim.video is not None else ""))
+    print(
+        f"video:    {sim.video_source}"
+        + (f" ({len(sim.video)} frames)" if sim.video is not None else "")
+    )
     for note in sim.video_notes:
         print(f"  converted: {note}" if "->" in note else f"  note: {note}")
     print(f"encoding: P = {np.array2string(sim.encoding, precision=3)}")
@@ -662,8 +666,10 @@ def main(argv: list[str] | None = None) -> Simulation:
     status = "stayed finite and in the box" if d < 0 else f"DIVERGED at t = {sim.time[d]:.2f} s"
     print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}")
     if sim.error is not None and len(sim.error):
-        print(f"error:    Wasserstein-1 to the truth at t = {sim.time[len(sim.error) - 1]:.2f} s: "
-              f"{sim.error[-1]:.4f} box units")
+        print(
+            f"error:    Wasserstein-1 to the truth at t = {sim.time[len(sim.error) - 1]:.2f} s: "
+            f"{sim.error[-1]:.4f} box units"
+        )
     out = write_trajectory(args.out, sim)
     bounds = np.asarray(trained.model.stats.bounds, dtype=float)
     gif = write_animation(args.gif or args.out.with_suffix(".gif"), sim, bounds)

@@ -32,4 +32,5 @@ stats:                   # normalisation statistics written to metadata.json (tr
   radius: 0.12           # connectivity radius R
   state_stride: 5        # every 5th state enters the edge statistics
 chunk_size: 8            # trajectories per solver launch and per resumable part file
+arch: cpu                # Taichi backend: cpu (bit-for-bit reproducible) or cuda
 jobs: 2                  # worker processes (each runs Taichi single-threaded: bit-for-bit reproducible)
