@@ -227,7 +227,8 @@ def test_gns_flops_hand_count() -> None:
     n, e = 6, 10
     node_enc = 2 * n * (3 * 5 + 5 * 4)
     edge_enc = 2 * e * (2 * 5 + 5 * 4)
-    block = 2 * e * (12 * 5 + 5 * 4) + 2 * n * (8 * 5 + 5 * 4)
+    # edge MLP: first layer split into edge (e rows) + sender and receiver (n rows each) parts
+    block = 2 * (e + 2 * n) * (4 * 5) + 2 * e * (5 * 4) + 2 * n * (8 * 5 + 5 * 4)
     decoder = 2 * n * (4 * 5 + 5 * 2)
     assert model.flops(n, e) == node_enc + edge_enc + 2 * block + decoder
     # Table 2 model, one graph of 150 particles and 45 neighbours each.

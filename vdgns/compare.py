@@ -21,6 +21,7 @@ import csv
 import io
 import json
 import math
+import os
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -337,6 +338,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> str | None:
     """Run the comparison, print Table 1 (x1e-8) and the new run; returns the new run id."""
     args = _parser().parse_args(argv)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
     cmp = compare(uri, args.experiment, args.vdgns, args.baseline)
     print(

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -650,6 +651,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
 def main(argv: list[str] | None = None) -> Simulation:
     """Simulate, write the trajectory and the GIF, print what was done; returns the simulation."""
     args = _parser().parse_args(argv)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     sim, trained = simulate(args)
     n = sim.positions.shape[1]
     print(f"model:    {trained.model_name} run {sim.run_id}")

@@ -10,6 +10,7 @@ the sizes of the VDGNS paper, Appendix B, Table 2 (REFERENCE section 4). The net
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.nn import MessagePassing
 
@@ -73,24 +74,38 @@ class InteractionNetwork(MessagePassing):
 
     def forward(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> tuple[Tensor, Tensor]:
         """Updated ``(node latents (N, latent), edge latents (E, latent))``."""
-        edge_new = self.edge_updater(edge_index, x=x, edge_attr=edge_attr)
+        edge_new = self.edge_update(x, edge_index, edge_attr)
         aggregated = self.propagate(edge_index, message_in=edge_new, size=(x.size(0), x.size(0)))
         node_new = self.node_mlp(torch.cat([x, aggregated], dim=-1))
         if self.residual:
             return x + node_new, edge_attr + edge_new
         return node_new, edge_new
 
-    def edge_update(self, x_j: Tensor, x_i: Tensor, edge_attr: Tensor) -> Tensor:
-        """:math:`\\phi_e([e_{ij}, v_j, v_i])`: ``x_j`` sender, ``x_i`` receiver latents."""
-        return self.edge_mlp(torch.cat([edge_attr, x_j, x_i], dim=-1))
+    def edge_update(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
+        """:math:`\\phi_e([e_{ij}, v_j, v_i])` (``j`` sender, ``i`` receiver).
+
+        The first layer of :math:`\\phi_e` is applied as ``W_e e_ij + (W_s v)_j + (W_r v)_i``: the
+        same numbers as the layer on the concatenation, but the sender and receiver parts are
+        multiplied once per node instead of once per edge (about 40 edges per node here), and
+        the (E, 3 latent) concatenation is never built.
+        """
+        first = self.edge_mlp.linears[0]
+        w, lat = first.weight, self.latent
+        h = F.linear(edge_attr, w[:, :lat], first.bias)
+        h = h + F.linear(x, w[:, lat : 2 * lat])[edge_index[0]]
+        h = h + F.linear(x, w[:, 2 * lat :])[edge_index[1]]
+        return self.edge_mlp.layers[1:](h)
 
     def message(self, message_in: Tensor) -> Tensor:
         """The message of an edge is its updated latent (summed at the receiver)."""
         return message_in
 
     def flops(self, n_nodes: int, n_edges: int) -> int:
-        """Matmul FLOPs of one block (see :meth:`GNS.flops`)."""
-        return self.edge_mlp.flops(n_edges) + self.node_mlp.flops(n_nodes)
+        """Matmul FLOPs of one block as computed (see :meth:`edge_update` and :meth:`GNS.flops`)."""
+        first = self.edge_mlp.linears[0]
+        split = 2 * first.out_features * self.latent * (n_edges + 2 * n_nodes)
+        rest = self.edge_mlp.flops(n_edges) - 2 * first.in_features * first.out_features * n_edges
+        return split + rest + self.node_mlp.flops(n_nodes)
 
     def __repr__(self) -> str:
         res = ", residual" if self.residual else ""

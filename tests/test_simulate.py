@@ -1,0 +1,200 @@
+"""``python -m vdgns.simulate`` from real tiny runs: video in, trajectory + GIF out, clear errors."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import h5py
+import mlflow
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from tests.test_compare import fit_run
+from vdgns import simulate
+from vdgns.simulate import SimulationError, to_model_video
+
+STEPS = 10  # 0.1 s: enough to see the rollout move, cheap on a CPU
+
+
+@pytest.fixture(scope="module")
+def runs(tiny_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("simulate")
+    return {
+        "uri": f"sqlite:///{root}/mlflow.db",
+        "vdgns": fit_run("vdgns", tiny_data, root, "--evaluate", "false"),
+        "baseline": fit_run("baseline", tiny_data, root, "--evaluate", "false"),
+        "data": tiny_data,
+    }
+
+
+def sim_args(runs, model: str, *extra) -> list[str]:
+    return ["--run-id", runs[model], "--tracking-uri", runs["uri"], "--seconds", "0.1", *extra]
+
+
+def check_rollout(positions: np.ndarray, diverged_frame: int, n: int) -> None:
+    assert positions.shape == (STEPS, n, 2) and positions.dtype == np.float32
+    if diverged_frame < 0:
+        assert np.isfinite(positions).all()
+    else:  # finite up to the flagged frame, NaN from it on
+        assert np.isfinite(positions[:diverged_frame]).all()
+        assert np.isnan(positions[diverged_frame:]).all()
+
+
+def gif_frames(path) -> tuple[int, tuple[int, int]]:
+    with Image.open(path) as im:
+        return im.n_frames, im.size
+
+
+def test_test_video_and_disc(runs, tmp_path, capsys):
+    out = tmp_path / "disc.h5"
+    sim = simulate.main(
+        sim_args(runs, "vdgns", "--test-video", "2", "--disc", "0.5", "0.45", "0.15",
+                 "--out", str(out))
+    )  # fmt: skip
+    text = capsys.readouterr().out
+    assert "test.h5:00002/video (80 frames)" in text and str(out) in text
+    assert "rollout:  10 frames (0.10 s)" in text
+    # the disc is sampled like the generator's: round(4 pi r^2 / dx^2) particles, at rest
+    n = round(4.0 * math.pi * 0.15**2 * 16**2)
+    with h5py.File(out, "r") as f:
+        positions, window = f["positions"][()], f["initial_window"][()]
+        encoding, video = f["encoding"][()], f["video"][()]
+        attrs = dict(f.attrs)
+        check_rollout(positions, int(attrs["diverged_frame"]), n)
+        assert f["time"][()] == pytest.approx(0.01 * np.arange(1, STEPS + 1))
+    assert window.shape == (4, n, 2) and (window == window[:1]).all()  # C + 1 identical frames
+    assert np.hypot(window[0, :, 0] - 0.5, window[0, :, 1] - 0.45).max() <= 0.15 + 1e-6
+    assert attrs["run_id"] == runs["vdgns"] and attrs["model"] == "vdgns"
+    assert attrs["video_source"].endswith("test.h5:00002/video") and attrs["material"] == "snow"
+    # P is the encoder's output for that video
+    with h5py.File(runs["data"] / "test.h5", "r") as f:
+        assert np.array_equal(video, f["00002/video"][()])
+    model = mlflow.pytorch.load_model(f"runs:/{runs['vdgns']}/model")
+    with torch.no_grad():
+        expected = model.encode_video(torch.from_numpy(video)[None])[0].numpy()
+    np.testing.assert_allclose(encoding, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(sim.encoding, encoding)
+    frames, size = gif_frames(out.with_suffix(".gif"))
+    assert frames == 2 and size == (2 * 160 + 4, 174)  # video | predicted, every 5th frame
+
+
+def test_converted_video_and_test_state(runs, tmp_path, capsys):
+    grey = (np.random.default_rng(0).random((20, 32, 32)) * 255).astype(np.uint8)
+    np.save(tmp_path / "grey.npy", grey)
+    out, gif = tmp_path / "state.npz", tmp_path / "anim.gif"
+    simulate.main(
+        sim_args(runs, "vdgns", "--video", str(tmp_path / "grey.npy"), "--test-state", "1",
+                 "--out", str(out), "--gif", str(gif))
+    )  # fmt: skip
+    text = capsys.readouterr().out
+    assert "converted: grey frames (32, 32) -> RGB" in text
+    assert "converted: resized 32x32 -> 64x64" in text
+    assert "20 frames; the model was trained on 80-frame videos" in text
+    z = np.load(out)
+    with h5py.File(runs["data"] / "test.h5", "r") as f:
+        true = f["00001/position"][()]
+    n = true.shape[1]
+    check_rollout(z["positions"], int(z["diverged_frame"]), n)
+    assert np.array_equal(z["initial_window"], true[97:101])  # the state at t = 1 s, C = 3
+    assert np.array_equal(z["true_positions"], true[101 : 101 + STEPS])
+    assert z["error"].shape == (STEPS,) and (z["error"] >= 0).all()
+    assert z["video"].shape == (20, 64, 64, 3) and z["video"].dtype == np.uint8
+    assert "resized 32x32 -> 64x64" in str(z["video_notes"])
+    assert str(z["material"]) == "water"
+    frames, size = gif_frames(gif)
+    assert frames == 2 and size == (3 * 160 + 2 * 4, 174)  # video | predicted | true
+
+
+def test_baseline_takes_a_material_not_a_video(runs, tmp_path, capsys):
+    with pytest.raises(SimulationError, match="is a baseline run: it takes no video.*--material"):
+        simulate.main(sim_args(runs, "baseline", "--disc", "0.5", "0.5", "0.2"))
+    sim = simulate.main(
+        sim_args(runs, "baseline", "--disc", "0.5", "0.5", "0.2", "--material", "sand",
+                 "--out", str(tmp_path / "b.h5"))
+    )  # fmt: skip
+    assert sim.model_name == "baseline" and sim.video is None
+    np.testing.assert_array_equal(sim.encoding, [0, 0, 1, 0])
+    assert sim.positions.shape[0] == STEPS
+    assert "video: " in capsys.readouterr().out
+
+
+def test_video_conversions():
+    rgba = np.random.default_rng(1).random((5, 64, 64, 4)).astype(np.float32)
+    video, notes = to_model_video(rgba)
+    assert video.shape == (5, 64, 64, 3) and video.dtype == np.uint8
+    assert notes == ["RGBA -> RGB (alpha dropped)", "float32 values in [0, 1] -> uint8 0..255"]
+    np.testing.assert_array_equal(video, np.round(rgba[..., :3] * 255).astype(np.uint8))
+    first = np.zeros((3, 3, 60, 66), dtype=np.uint8)  # channels first, nearly square
+    video, notes = to_model_video(first)
+    assert video.shape == (3, 64, 64, 3)
+    assert notes[0].startswith("channels first") and "resized 66x60 -> 64x64" in notes[-1]
+    same = np.zeros((2, 64, 64, 3), dtype=np.uint8)
+    assert to_model_video(same)[1] == []
+
+
+@pytest.mark.parametrize(
+    "array, message",
+    [
+        (np.zeros(100, dtype=np.uint8), r"shape \(100,\); expected \(F, H, W, 3\)"),
+        (np.zeros((0, 64, 64, 3), dtype=np.uint8), "has no frames"),
+        (np.zeros((64, 64, 3), dtype=np.uint8), "that is one image"),
+        (np.zeros((4, 64, 128, 3), dtype=np.uint8), "aspect ratio 2.00.*crop"),
+        (np.zeros((4, 8, 8, 3), dtype=np.uint8), "too small"),
+        (np.full((4, 64, 64, 3), 300, dtype=np.int32), r"values in \[300, 300\]"),
+        (np.full((4, 64, 64, 3), np.nan), "NaN"),
+        (np.array([["a"]]), "must be numbers"),
+    ],
+)
+def test_bad_videos(array, message):
+    with pytest.raises(SimulationError, match=message):
+        to_model_video(array)
+
+
+def test_video_files(tmp_path):
+    frames = [Image.new("RGB", (48, 48), (10 * i, 0, 0)) for i in range(4)]
+    frames[0].save(tmp_path / "a.gif", save_all=True, append_images=frames[1:], duration=50)
+    raw, notes = simulate.read_video_file(tmp_path / "a.gif")
+    assert raw.shape == (4, 48, 48, 3) and notes == []
+    np.savez(tmp_path / "v.npz", video=np.zeros((2, 64, 64, 3), np.uint8))
+    assert simulate.read_video_file(tmp_path / "v.npz")[0].shape == (2, 64, 64, 3)
+    with pytest.raises(SimulationError, match="no such file"):
+        simulate.read_video_file(tmp_path / "missing.npy")
+    with pytest.raises(SimulationError, match="unknown format '.txt'"):
+        (tmp_path / "v.txt").write_text("x")
+        simulate.read_video_file(tmp_path / "v.txt")
+    (tmp_path / "v.mp4").write_bytes(b"\0" * 16)
+    try:
+        import cv2  # noqa: F401
+    except ImportError:
+        try:
+            import imageio  # noqa: F401
+        except ImportError:
+            with pytest.raises(SimulationError, match="pip install imageio imageio-ffmpeg"):
+                simulate.read_video_file(tmp_path / "v.mp4")
+
+
+def test_command_line_errors(runs, tmp_path, capsys):
+    np.save(tmp_path / "flat.npy", np.zeros(10, dtype=np.uint8))
+    cases = [
+        (["--run-id", "nope", "--tracking-uri", runs["uri"], "--test-video", "0",
+          "--test-state", "0"], "there is no MLflow run 'nope'"),
+        (sim_args(runs, "vdgns", "--video", str(tmp_path / "flat.npy"), "--test-state", "0"),
+         r"flat.npy has shape \(10,\)"),
+        (sim_args(runs, "vdgns", "--test-video", "0", "--disc", "0.9", "0.5", "0.2"),
+         "leaves the box: the walls are at x in"),
+        (sim_args(runs, "vdgns", "--test-video", "99", "--test-state", "0"),
+         "--test-video 99 is out of range: .* holds 8 test trajectories"),
+        (sim_args(runs, "vdgns", "--test-state", "0"), "add --video FILE or --test-video K"),
+        (sim_args(runs, "vdgns", "--test-video", "0", "--test-state", "0", "--out", "x.txt"),
+         "write .h5 or .npz"),
+    ]  # fmt: skip
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as e:
+            simulate.cli_main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2, argv
+        assert err.startswith("error: ") and err.count("\n") == 1, err
+        assert re.search(message, err), (message, err)
