@@ -166,7 +166,7 @@ def build_graph(
     vel = velocities(window)  # (N, C, 2)
     if noise is not None and noise.kind == "gaussian" and noise.velocity_std > 0:
         vel = vel + randn_like(vel) * noise.velocity_std
-    pos = window[:, -1]
+    pos = window[:, -1].contiguous()
     wall = wall_distances(pos, stats.bounds, stats.radius)
     if noise is not None and noise.kind == "gaussian" and noise.wall_std > 0:
         wall = wall + randn_like(wall) * noise.wall_std
