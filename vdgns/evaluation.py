@@ -209,7 +209,9 @@ def _state_mse(
     out = np.empty(len(states))
     for index, raw in _state_batches(ds, states, videos, max_nodes):
         batch = dm.make_batch(_to(raw, device), noise, generator)
-        encoding = model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
+        encoding = (
+            model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
+        )
         pred = model.predict_acceleration(batch.graph, encoding)
         err = (pred.double() - batch.graph.target.double()).pow(2).mean(1)  # (N,)
         out[index] = _per_state_mean(err, batch.graph.batch, batch.num_states).cpu().numpy()

@@ -26,6 +26,38 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: epoch
+    # the paper's Results (vdgns.callbacks), computed at the end of testing on rank 0 and logged
+    # to MLflow under eval/* and evaluation/*; `every_n_epochs: n` also runs one during fit.
+    # conf/fit/tiny.yaml repeats this whole list with cheap sizes (a list replaces, not merges)
+    - class_path: vdgns.callbacks.OneStepMSE        # Table 1
+      init_args:
+        state_stride: 1           # every test state ("averaged across the whole evaluation dataset")
+    - class_path: vdgns.callbacks.Rollout           # Figure 1 top-middle, GIFs
+      init_args:
+        start: 100                # t = 1 s
+        steps: 300                # to t = 4 s (cut to the 299 steps a 400-frame trajectory holds)
+        max_trajectories: null    # every test trajectory
+        frame_stride: 1           # W1 at every frame
+        n_animations: 4           # one GIF per material
+        gif_stride: 5             # real time at 20 fps
+    - class_path: vdgns.callbacks.NoiseRobustness   # Figure 1 top-left
+      init_args:
+        levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
+        state_stride: 10
+    - class_path: vdgns.callbacks.LatentSpace       # Figure 1 top-right (VDGNS)
+      init_args:
+        quantile: 0.85
+    - class_path: vdgns.callbacks.Silhouette        # Figure 1 bottom-left (VDGNS)
+      init_args:
+        lengths: [5, 10, 20, 40, 80]
+    - class_path: vdgns.callbacks.Linearity         # Figure 1 bottom-middle (VDGNS)
+      init_args:
+        n_interp: 10
+        n_states: 16
+    - class_path: vdgns.callbacks.FrictionSweep     # Figure 1 bottom-right
+      init_args:
+        state_stride: 1
+    - class_path: vdgns.callbacks.Figure1           # the six panels in one figure
 data:
   root: data/paper
   batch_size: 8               # states per batch and per device (the paper's 8)

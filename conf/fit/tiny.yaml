@@ -4,6 +4,54 @@ trainer:
   limit_train_batches: 40
   limit_val_batches: 10
   log_every_n_steps: 5
+  callbacks:   # replaces default.yaml's list: its first three entries are repeated verbatim
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        save_top_k: 1
+        save_last: false
+        filename: best-epoch{epoch}-step{step}
+        auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        every_n_train_steps: 500
+        save_top_k: 0
+        save_last: true
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: epoch
+    # the evaluation callbacks, sized for seconds on a CPU
+    - class_path: vdgns.callbacks.OneStepMSE
+      init_args:
+        state_stride: 20
+    - class_path: vdgns.callbacks.Rollout
+      init_args:
+        start: 100
+        steps: 300
+        max_trajectories: 4       # one per material
+        frame_stride: 10
+        n_animations: 2
+        gif_stride: 10
+    - class_path: vdgns.callbacks.NoiseRobustness
+      init_args:
+        levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
+        state_stride: 60
+    - class_path: vdgns.callbacks.LatentSpace
+      init_args:
+        quantile: 0.85
+        grid_size: 50
+    - class_path: vdgns.callbacks.Silhouette
+      init_args:
+        lengths: [5, 10, 20, 40, 80]
+    - class_path: vdgns.callbacks.Linearity
+      init_args:
+        n_interp: 10
+        n_states: 2
+    - class_path: vdgns.callbacks.FrictionSweep
+      init_args:
+        state_stride: 30
+    - class_path: vdgns.callbacks.Figure1
 data:
   root: data/tiny
   val_state_stride: 20

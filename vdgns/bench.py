@@ -1,0 +1,703 @@
+"""``python -m vdgns.bench [--root data/paper] [--quick]``: where the learner's time goes.
+
+Measured on the ``paper`` data set (made first with ``python -m data_gen --preset paper`` when
+``data/paper`` is missing), on real batches of 8 states from :class:`VideoStateDataModule`
+(``make bench``; ``docs/benchmarks.md`` explains every number):
+
+(a) graph construction per state: :func:`vdgns.features.build_graph` (neighbours, features,
+    normalisation, training noise) on batches of 8 states, and the neighbour search alone;
+(b) training: forward + backward + Adam step of VDGNS (video encoder on 80-frame videos) and of
+    the baseline, on prebuilt batches ("compute step"), split into its parts and profiled by op
+    kind, beside the *floor*: the FLOPs of every layer (the models' ``flops()``, backward = 2x
+    forward except the weight-only gradient of layers fed with data) at the matrix-multiply rate
+    ``torch.mm`` reaches here on matrices shaped like the biggest layers, measured in the same
+    run; then the whole Lightning training loop (HDF5 reads, graphs, step, logging);
+(c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
+    MPM solver making the same 3 s (300 frames);
+(d) the full evaluation of a paper run: timed when ``vdgns.callbacks.default_callbacks``
+    exists, otherwise reported as not available yet.
+
+Everything is printed as a table and stored under the key ``"vdgns"`` of ``bench/results.json``.
+CPU timings are medians of repeated rounds; the load average is recorded beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from data_gen.bench import RESULTS, load_average, machine_info, update_results
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_ROOT = REPO / "data" / "paper"
+GRAPH_TARGET_MS = 1.0  # per state
+FLOOR_TARGET = 1.5  # compute step within 1.5x of the matmul floor
+AUTHORS_GRAPH_MS = 70.0
+
+
+class BenchError(RuntimeError):
+    """A benchmark that cannot run; the message says why and what to do."""
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def median_rounds(fn: Callable[[], None], rounds: int, per_round: int = 1) -> tuple[float, list]:
+    """Median over ``rounds`` of the mean seconds per call of ``fn`` (called ``per_round`` times)."""
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(per_round):
+            fn()
+        times.append((time.perf_counter() - t0) / per_round)
+    return float(np.median(times)), times
+
+
+def ensure_data(root: Path) -> Path:
+    """``root``, after making the paper data set there if it is the default and missing."""
+    if (root / "metadata.json").exists():
+        return root
+    if root.resolve() != DEFAULT_ROOT.resolve():
+        raise BenchError(
+            f"{root} holds no data set (no metadata.json): make it with `python -m data_gen "
+            f"--preset paper --out {root}` or point --root at a folder made by `make data`"
+        )
+    print(f"{root} is missing: making it with `python -m data_gen --preset paper` (about a minute)")
+    cmd = [sys.executable, "-m", "data_gen", "--preset", "paper", "--out", str(root), "--quiet"]
+    if subprocess.run(cmd, cwd=REPO).returncode != 0:
+        raise BenchError(f"making the paper data set failed: run `{' '.join(cmd)}` to see why")
+    return root
+
+
+def mm_rate(m: int, k: int, n: int, rounds: int = 7) -> dict:
+    """GFLOP/s of ``torch.mm`` of an (m, k) by a (k, n) float32 matrix (median of rounds)."""
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    torch.mm(a, b)
+    reps = max(1, int(2e8 // (2 * m * k * n)))  # about 0.2 GFLOP per round
+    sec, _ = median_rounds(lambda: torch.mm(a, b), rounds, reps)
+    return {"shape": [m, k, n], "seconds": sec, "gflops": 2 * m * k * n / sec / 1e9}
+
+
+def group_rate(shapes: Sequence[tuple[int, int, int]], rounds: int) -> dict:
+    """Combined rate of a group of mm shapes: total FLOPs / total time."""
+    parts = [mm_rate(*s, rounds=rounds) for s in shapes]
+    flops = sum(2 * p["shape"][0] * p["shape"][1] * p["shape"][2] for p in parts)
+    return {"parts": parts, "gflops": flops / sum(p["seconds"] for p in parts) / 1e9}
+
+
+# --------------------------------------------------------------------------- data
+
+
+def real_batches(dm, n: int) -> tuple[list[dict], dict]:
+    """``n`` collated training batches (shuffled, class-matched videos) and the loader's time."""
+    loader = dm.train_dataloader()
+    it = iter(loader)
+    next(it)  # opens the HDF5 file
+    raws, times = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        raws.append(next(it))
+        times.append(time.perf_counter() - t0)
+    ds = dm.dataset("train")
+    win, vid = [], []
+    for raw in raws[: min(n, 8)]:
+        for k, t, v in zip(raw["trajectory"], raw["frame"], raw["video_trajectory"]):
+            t0 = time.perf_counter()
+            ds.read_window(int(k), int(t))
+            t1 = time.perf_counter()
+            ds.read_video(int(v))
+            win.append(t1 - t0)
+            vid.append(time.perf_counter() - t1)
+    bs = dm.hparams.batch_size
+    info = {
+        "loader_ms_per_batch": 1e3 * float(np.median(times)),
+        "hdf5_window_ms_per_state": 1e3 * float(np.median(win)),
+        "hdf5_video_ms_per_state": 1e3 * float(np.median(vid)),
+        "collate_and_rest_ms_per_batch": 1e3
+        * (float(np.median(times)) - bs * (float(np.median(win)) + float(np.median(vid)))),
+        "video_mb_per_batch": raws[0]["video"].numel() / 1e6,
+    }
+    return raws, info
+
+
+# --------------------------------------------------------------------------- (a) graphs
+
+
+def bench_graphs(dm, raws: list[dict], rounds: int) -> dict:
+    """Graph construction per state, with training noise, without, and the neighbours alone."""
+    from vdgns.neighbors import radius_graph
+
+    stats = dm.stats
+    states = sum(len(r["material"]) for r in raws)
+
+    def build(noise):
+        return lambda: [dm.make_batch(r, noise) for r in raws]
+
+    def neighbours(method: str):
+        return lambda: [
+            radius_graph(r["window"][:, -1], stats.radius, batch=r["batch"], method=method)
+            for r in raws
+        ]
+
+    build(dm.noise)()  # warm-up
+    out = {}
+    for name, fn in (
+        ("total_train_noise", build(dm.noise)),
+        ("total_no_noise", build(None)),
+        ("neighbours_kdtree", neighbours("kdtree")),
+        ("neighbours_cells", neighbours("cells")),
+    ):
+        sec, _ = median_rounds(fn, rounds)
+        out[name + "_ms_per_state"] = 1e3 * sec / states
+    out["rest_ms_per_state"] = out["total_train_noise_ms_per_state"]
+    out["rest_ms_per_state"] -= out["neighbours_kdtree_ms_per_state"]
+    batches = [dm.make_batch(r, None) for r in raws]
+    out["particles_per_state"] = float(np.mean([b.graph.x.shape[0] for b in batches])) / len(
+        raws[0]["material"]
+    )
+    out["edges_per_state"] = float(
+        np.mean([b.graph.edge_index.shape[1] for b in batches]) / len(raws[0]["material"])
+    )
+    out["target_ms_per_state"] = GRAPH_TARGET_MS
+    out["meets_target"] = out["total_train_noise_ms_per_state"] < GRAPH_TARGET_MS
+    return out
+
+
+# --------------------------------------------------------------------------- (b) training
+
+
+def first_linear_flops(mlp, rows: int) -> int:
+    """FLOPs of the first Linear of ``mlp`` on ``rows`` rows (its input needs no gradient)."""
+    lin = mlp.linears[0]
+    return 2 * lin.in_features * lin.out_features * rows
+
+
+def model_flops(model, n_nodes: float, n_edges: float, batch: int, frames: int) -> dict:
+    """Forward and forward+backward FLOPs of one training step of ``model``.
+
+    Backward = 2x forward (input and weight gradients), except the first layer of every MLP fed
+    with data (node/edge encoders, the video's frame MLP), whose input gradient is never needed.
+    """
+    n, e = int(round(n_nodes)), int(round(n_edges))
+    gns_fwd = model.gns.flops(n, e)
+    gns_skip = first_linear_flops(model.gns.node_encoder, n)
+    gns_skip += first_linear_flops(model.gns.edge_encoder, e)
+    out = {"gns_forward": gns_fwd, "gns_train": 3 * gns_fwd - gns_skip}
+    enc = getattr(model, "video_encoder", None)
+    if enc is not None:
+        vid_fwd = batch * enc.flops(frames)
+        skip = first_linear_flops(enc.frame_encoder, batch * frames)
+        out.update(video_forward=vid_fwd, video_train=3 * vid_fwd - skip)
+    return out
+
+
+def floor_seconds(flops: dict, rates: dict) -> dict:
+    """Matmul floor of one step: FLOPs of each network at the rate of its layer shapes."""
+    out = {"gns": flops["gns_train"] / (rates["gns"]["gflops"] * 1e9)}
+    if "video_train" in flops:
+        out["video"] = flops["video_train"] / (rates["video"]["gflops"] * 1e9)
+    out["total"] = sum(out.values())
+    return out
+
+
+def make_optimizer(model) -> torch.optim.Optimizer:
+    """The optimiser the module trains with (its own ``configure_optimizers``)."""
+    conf = model.configure_optimizers()
+    return conf["optimizer"] if isinstance(conf, dict) else conf
+
+
+def compute_step(model, opt, batch) -> None:
+    """One training step as Lightning runs it: model_step, zero_grad, backward, Adam step."""
+    loss, _ = model.model_step(batch)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+
+
+def step_parts(model, opt, batches: list, detach_encoding: bool = False) -> dict:
+    """Median seconds of the encoding, the GNS forward + loss, backward and Adam step."""
+    parts: dict[str, list[float]] = {"encoding": [], "gns_forward": [], "backward": [], "adam": []}
+    for b in batches:
+        t0 = time.perf_counter()
+        enc = model.physical_encoding(b)
+        if detach_encoding:
+            enc = enc.detach()
+        t1 = time.perf_counter()
+        pred = model.predict_normalized(b.graph, enc)
+        loss = F.mse_loss(pred, model.stats.normalise_acc(b.graph.target))
+        t2 = time.perf_counter()
+        opt.zero_grad()
+        loss.backward()
+        t3 = time.perf_counter()
+        opt.step()
+        t4 = time.perf_counter()
+        for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            parts[k].append(v)
+    return {k: float(np.median(v)) for k, v in parts.items()}
+
+
+CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("LSTM kernels", ("lstm", "rnn")),
+    ("matmul (mm, addmm, bmm)", ("aten::mm", "aten::addmm", "aten::bmm", "aten::_mkl")),
+    (
+        "scatter/gather (message passing)",
+        ("scatter", "gather", "index_select", "index_add", "aten::index", "segment"),
+    ),
+    ("cat / copy / fill (memory)", ("cat", "copy", "fill", "zero", "clone", "contiguous", "to")),
+    ("reductions (sum, loss)", ("sum", "mean", "mse", "norm")),
+)
+
+
+def categorise(name: str) -> str:
+    """The op kind of a profiler event name (elementwise when nothing else matches)."""
+    low = name.lower()
+    for cat, keys in CATEGORIES:
+        if any(k in low for k in keys):
+            return cat
+    return "elementwise (tanh, add, mul, ...)"
+
+
+def profile_step(model, opt, batches: list) -> dict:
+    """Self CPU time per op kind of forward + backward (the Adam step is timed apart)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    def fwd_bwd(b):
+        loss, _ = model.model_step(b)
+        opt.zero_grad()
+        loss.backward()
+
+    fwd_bwd(batches[0])
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for b in batches:
+            fwd_bwd(b)
+        wall = (time.perf_counter() - t0) / len(batches)
+    cats: dict[str, float] = {}
+    n_ops = 0
+    for ev in prof.key_averages():
+        if not ev.key.startswith("aten::") and "lstm" not in ev.key.lower():
+            continue  # autograd/record_function wrappers: their time is inside the aten ops
+        cat = categorise(ev.key)
+        cats[cat] = cats.get(cat, 0.0) + ev.self_cpu_time_total / 1e6 / len(batches)
+        n_ops += ev.count
+    inside = sum(cats.values())
+    cats["outside ops (Python, autograd engine, dispatch)"] = max(wall - inside, 0.0)
+    return {"profiled_wall_s": wall, "ops_per_step": n_ops / len(batches), "seconds": cats}
+
+
+def lightning_fit(model_cls, root: Path, warmup: int, steps: int) -> dict:
+    """Steps per second of ``Trainer.fit`` (num_workers=0, no validation, logger or checkpoints)."""
+    import lightning as L
+
+    from vdgns.data import VideoStateDataModule
+
+    stamps: list[float] = []
+
+    class Clock(L.Callback):
+        def on_train_batch_end(self, *args, **kwargs) -> None:
+            stamps.append(time.perf_counter())
+
+    L.seed_everything(0, verbose=False)
+    dm = VideoStateDataModule(root=str(root), batch_size=8)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_steps=warmup + steps,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[Clock()],
+    )
+    trainer.fit(model_cls(), datamodule=dm)
+    sec = (stamps[-1] - stamps[warmup - 1]) / (len(stamps) - warmup)
+    return {"steps": len(stamps) - warmup, "seconds_per_step": sec, "steps_per_s": 1.0 / sec}
+
+
+def bench_training(dm, raws: list[dict], rates: dict, args) -> dict:
+    """(b) for both models: compute step, floor, parts, profile and the Lightning loop."""
+    from vdgns.modules import VDGNS, Baseline
+
+    batches = [dm.make_batch(r, dm.noise) for r in raws]
+    bs = len(raws[0]["material"])
+    frames = int(raws[0]["video"].shape[1])
+    n_nodes = float(np.mean([b.graph.x.shape[0] for b in batches]))
+    n_edges = float(np.mean([b.graph.edge_index.shape[1] for b in batches]))
+    out = {"batch_size": bs, "video_frames": frames, "nodes": n_nodes, "edges": n_edges}
+    for name, cls in (("vdgns", VDGNS), ("baseline", Baseline)):
+        torch.manual_seed(0)
+        model = cls()
+        model.set_stats(dm.stats)
+        opt = make_optimizer(model)
+        for b in batches[:2]:
+            compute_step(model, opt, b)  # warm-up (allocator, oneDNN primitives)
+        sec, rounds = median_rounds(
+            lambda m=model, o=opt: [compute_step(m, o, b) for b in batches], args.rounds
+        )
+        step = sec / len(batches)
+        flops = model_flops(model, n_nodes, n_edges, bs, frames)
+        floor = floor_seconds(flops, rates)
+        res = {
+            "compute_step_s": step,
+            "compute_steps_per_s": 1.0 / step,
+            "compute_samples_per_s": bs / step,
+            "rounds_s_per_step": [r / len(batches) for r in rounds],
+            "flops": flops,
+            "floor_s": floor,
+            "ratio_to_floor": step / floor["total"],
+            "meets_target": step / floor["total"] <= FLOOR_TARGET,
+            "parts_s": step_parts(model, opt, batches),
+            "profile": profile_step(model, opt, batches[: args.profile_steps]),
+        }
+        if name == "vdgns":  # the backward of the GNS alone, to split the backward
+            res["parts_gns_only_s"] = step_parts(model, opt, batches, detach_encoding=True)
+        mm_flops = flops["gns_train"] + flops.get("video_train", 0)
+        mm_time = sum(
+            v for k, v in res["profile"]["seconds"].items() if k.startswith(("mat", "LS"))
+        )
+        res["in_situ_matmul_gflops"] = mm_flops / max(mm_time, 1e-9) / 1e9
+        if args.lightning_steps > 0:
+            res["lightning"] = lightning_fit(
+                cls, dm.root, args.lightning_warmup, args.lightning_steps
+            )
+            res["lightning"]["samples_per_s"] = bs * res["lightning"]["steps_per_s"]
+        out[name] = res
+        print(f"  {name}: compute step {1e3 * step:.0f} ms ({step / floor['total']:.1f}x floor)")
+    return out
+
+
+# --------------------------------------------------------------------------- (c) rollouts
+
+
+def test_states(dm, trajectories: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Windows x_{t0-C} .. x_{t0} (t0 = first frame, 1 s) of test trajectories, as one batch."""
+    ds = dm.dataset("test")
+    t0, c = dm.hparams.first_frame, dm.hparams.history
+    windows, sizes = [], []
+    for k in trajectories:
+        pos = ds.file[ds.names[k]]["position"][t0 - c : t0 + 1]
+        windows.append(torch.from_numpy(pos).transpose(0, 1))
+        sizes.append(pos.shape[1])
+    batch = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
+    return torch.cat(windows), batch, sizes
+
+
+def encodings(model, dm, trajectories: Sequence[int]) -> tuple[torch.Tensor, float]:
+    """Physical encodings from a video of another test trajectory of the same material."""
+    ds = dm.dataset("test")
+    rng = np.random.default_rng(0)
+    others = [int(rng.choice(ds.candidates[k])) for k in trajectories]
+    videos = torch.from_numpy(np.stack([ds.read_video(v) for v in others]))
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        enc = model.encode_video(videos)
+    return enc, time.perf_counter() - t0
+
+
+def mpm_ground_truth(dm, trajectories: Sequence[int], n_frames: int) -> dict:
+    """The MPM solver making ``n_frames`` frames of the same discs (one, and all batched)."""
+    from data_gen import mpm
+
+    ds = dm.dataset("test")
+    solver = mpm.MPMConfig(**ds.info.config["solver"])
+    discs = []
+    for k in trajectories:
+        g = ds.file[ds.names[k]]
+        a = g.attrs
+        rng = np.random.default_rng(int(a["seed"]))
+        d = mpm.sample_disc(rng, solver, str(a["material"]), float(a["friction_angle"]))
+        if not np.array_equal(d.positions, g["position"][0]):
+            raise BenchError(f"test trajectory {k}: its seed does not give its initial disc")
+        discs.append(d)
+    mpm.init_taichi("cpu")
+    mpm.simulate(discs[:1], 2, solver)  # compile
+    t0 = time.perf_counter()
+    mpm.simulate(discs[:1], n_frames + 1, solver)
+    single = time.perf_counter() - t0
+    out = {"frames": n_frames, "single_s": single, "single_frames_per_s": n_frames / single}
+    if len(discs) > 1:
+        t0 = time.perf_counter()
+        mpm.simulate(discs, n_frames + 1, solver)
+        batched = time.perf_counter() - t0
+        out.update(batched_trajectories=len(discs), batched_s=batched)
+        out["batched_frames_per_s"] = n_frames / batched
+    return out
+
+
+def bench_rollouts(dm, model, args) -> dict:
+    """(c) rollout steps per second, single and batched, beside the MPM solver."""
+    from vdgns.rollout import rollout
+
+    model.eval()
+    ds = dm.dataset("test")
+    sizes = np.array(ds.info.n_particles)
+    single = [int(np.argsort(sizes)[len(sizes) // 2])]  # the median-sized test trajectory
+    everyone = list(range(len(sizes)))
+    out: dict = {"single_trajectory": single[0], "single_particles": int(sizes[single[0]])}
+    window, batch, _ = test_states(dm, single)
+    enc, enc_s = encodings(model, dm, single)
+    out["encode_one_video_s"] = enc_s
+    rollout(model, window, batch, enc, 3)  # warm-up
+    t0 = time.perf_counter()
+    rollout(model, window, batch, enc, args.rollout_steps)
+    sec = time.perf_counter() - t0
+    out.update(single_steps=args.rollout_steps, single_s=sec)
+    out["single_steps_per_s"] = args.rollout_steps / sec
+    window, batch, _ = test_states(dm, everyone)
+    enc, enc_s = encodings(model, dm, everyone)
+    out.update(batched_trajectories=len(everyone), batched_particles=int(sizes.sum()))
+    out["encode_all_videos_s"] = enc_s
+    t0 = time.perf_counter()
+    rollout(model, window, batch, enc, args.batched_steps)
+    sec = time.perf_counter() - t0
+    out.update(batched_steps=args.batched_steps, batched_s=sec)
+    out["batched_steps_per_s"] = args.batched_steps / sec
+    out["batched_state_steps_per_s"] = len(everyone) * args.batched_steps / sec
+    out["batched_300_steps_s_extrapolated"] = 300 * sec / args.batched_steps
+    out["mpm"] = mpm_ground_truth(dm, everyone if args.mpm_batched else single, 300)
+    return out
+
+
+# --------------------------------------------------------------------------- (d) evaluation
+
+
+def bench_evaluation(dm, model) -> dict:
+    """The full evaluation of a paper run, when ``vdgns.callbacks.default_callbacks`` exists."""
+    try:
+        callbacks = importlib.import_module("vdgns.callbacks")
+    except ImportError:
+        return {"available": False, "note": "not available yet (no vdgns.callbacks)"}
+    factory = getattr(callbacks, "default_callbacks", None)
+    if factory is None:
+        return {"available": False, "note": "not available yet (no default_callbacks)"}
+    import lightning as L
+
+    try:
+        cbs = factory()
+        trainer = L.Trainer(
+            accelerator="cpu",
+            devices=1,
+            max_steps=1,
+            limit_val_batches=0,
+            num_sanity_val_steps=0,
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            callbacks=list(cbs),
+        )
+        t0 = time.perf_counter()
+        trainer.fit(model, datamodule=dm)
+        trainer.test(model, datamodule=dm, verbose=False)
+        return {"available": True, "seconds": time.perf_counter() - t0}
+    except Exception as e:  # noqa: BLE001 - a slot for another module: report, do not fail
+        return {"available": False, "note": f"default_callbacks exists but failed here: {e!r}"}
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _ms(x: float) -> str:
+    return f"{1e3 * x:8.1f} ms"
+
+
+def format_report(res: dict) -> str:
+    """The tables printed at the end."""
+    m, g, t, r, d = res["machine"], res["graphs"], res["training"], res["rollout"], res["data"]
+    lines = [
+        f"vdgns benchmark on {res['root']} (torch {res['torch']}, {res['threads']} threads)",
+        f"machine: {m['cpu']}, {m['cores']} cores; load average before {m['loadavg']}, "
+        f"after {res['loadavg_after']}",
+        "",
+        f"data loading (DataLoader, num_workers=0): {d['loader_ms_per_batch']:.1f} ms per batch of "
+        f"{t['batch_size']} (HDF5 window {d['hdf5_window_ms_per_state']:.2f} ms + video "
+        f"{d['hdf5_video_ms_per_state']:.2f} ms per state, {d['video_mb_per_batch']:.1f} MB video)",
+        "",
+        f"(a) graph construction, batches of {t['batch_size']} states "
+        f"({g['particles_per_state']:.0f} particles, {g['edges_per_state']:.0f} edges per state)",
+        f"    total with training noise {g['total_train_noise_ms_per_state']:7.3f} ms/state  "
+        f"(target < {GRAPH_TARGET_MS} ms: {'met' if g['meets_target'] else 'NOT met'}; "
+        f"authors ~{AUTHORS_GRAPH_MS:.0f} ms)",
+        f"    total without noise       {g['total_no_noise_ms_per_state']:7.3f} ms/state",
+        f"    neighbours (kd-tree)      {g['neighbours_kdtree_ms_per_state']:7.3f} ms/state  "
+        f"(cell list: {g['neighbours_cells_ms_per_state']:.3f})",
+        f"    rest (features, normalisation, noise) {g['rest_ms_per_state']:7.3f} ms/state",
+        "",
+        f"(b) training, batch {t['batch_size']}, {t['nodes']:.0f} nodes and {t['edges']:.0f} "
+        f"edges per batch, {t['video_frames']}-frame videos",
+        f"    torch.mm rate: GNS-shaped {res['rates']['gns']['gflops']:.1f} GFLOP/s, "
+        f"video-shaped {res['rates']['video']['gflops']:.1f} GFLOP/s (fwd + backward shapes)",
+        f"    {'':<34}{'VDGNS':>12}{'baseline':>12}",
+    ]
+    v, b = t["vdgns"], t["baseline"]
+
+    def row(label: str, fn: Callable[[dict], str]) -> None:
+        lines.append(f"    {label:<34}{fn(v):>12}{fn(b):>12}")
+
+    row("compute step (fwd+bwd+Adam)", lambda x: f"{1e3 * x['compute_step_s']:.1f} ms")
+    row("  steps/s", lambda x: f"{x['compute_steps_per_s']:.2f}")
+    row("  samples/s", lambda x: f"{x['compute_samples_per_s']:.1f}")
+    row(
+        "GFLOP per step (fwd+bwd)",
+        lambda x: f"{(x['flops']['gns_train'] + x['flops'].get('video_train', 0)) / 1e9:.2f}",
+    )
+    row("floor at torch.mm rate", lambda x: f"{1e3 * x['floor_s']['total']:.1f} ms")
+    row("  ratio to floor (target 1.5)", lambda x: f"{x['ratio_to_floor']:.2f}x")
+    row("  matmul rate inside the step", lambda x: f"{x['in_situ_matmul_gflops']:.1f} GF/s")
+    for k in ("encoding", "gns_forward", "backward", "adam"):
+        row(f"  part: {k}", lambda x, k=k: f"{1e3 * x['parts_s'][k]:.1f} ms")
+    if "parts_gns_only_s" in v:
+        gns_bwd = v["parts_gns_only_s"]["backward"]
+        lines.append(
+            f"    VDGNS backward split: GNS {1e3 * gns_bwd:.1f} ms, video encoder "
+            f"{1e3 * (v['parts_s']['backward'] - gns_bwd):.1f} ms (by difference)"
+        )
+    lines.append("    forward + backward by op kind (profiler self time per step):")
+    cats = list(dict.fromkeys([*v["profile"]["seconds"], *b["profile"]["seconds"]]))
+    for c in cats:
+        row(f"  {c[:32]}", lambda x, c=c: f"{1e3 * x['profile']['seconds'].get(c, 0.0):.1f} ms")
+    row("  ops per step", lambda x: f"{x['profile']['ops_per_step']:.0f}")
+    if "lightning" in v:
+        row("Lightning fit: steps/s", lambda x: f"{x['lightning']['steps_per_s']:.2f}")
+        row("  samples/s", lambda x: f"{x['lightning']['samples_per_s']:.1f}")
+        row("  ms per step", lambda x: f"{1e3 * x['lightning']['seconds_per_step']:.0f} ms")
+    mp = r["mpm"]
+    lines += [
+        "",
+        "(c) rollout from t = 1 s (model after the benchmark's few training steps)",
+        f"    one trajectory ({r['single_particles']} particles): {r['single_steps']} steps in "
+        f"{r['single_s']:.2f} s = {r['single_steps_per_s']:.1f} steps/s",
+        f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} particles): "
+        f"{r['batched_steps_per_s']:.2f} steps/s = {r['batched_state_steps_per_s']:.1f} "
+        f"trajectory-steps/s over {r['batched_steps']} steps; 300 steps EXTRAPOLATED: "
+        f"{r['batched_300_steps_s_extrapolated']:.0f} s",
+        f"    MPM solver, same disc, 300 frames: {mp['single_s']:.2f} s = "
+        f"{mp['single_frames_per_s']:.0f} frames/s (Taichi, 1 thread)",
+    ]
+    if "batched_s" in mp:
+        lines.append(
+            f"    MPM solver, all {mp['batched_trajectories']} discs in one launch, 300 frames: "
+            f"{mp['batched_s']:.1f} s"
+        )
+    e = res["evaluation"]
+    lines += [
+        "",
+        "(d) full evaluation of a paper run: "
+        + (f"{e['seconds']:.1f} s" if e.get("available") else e["note"]),
+    ]
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m vdgns.bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="data set (default data/paper)")
+    p.add_argument("--quick", action="store_true", help="fewer batches and steps (a check)")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's own)")
+    p.add_argument("--batches", type=int, help="real batches measured (default 10, quick 4)")
+    p.add_argument("--rounds", type=int, help="timing rounds over them (default 3, quick 1)")
+    p.add_argument("--rollout-steps", type=int, help="steps of the single rollout (default 300)")
+    p.add_argument("--batched-steps", type=int, help="steps of the batched rollout (default 10)")
+    p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
+    return p
+
+
+def configure(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the defaults that depend on ``--quick``."""
+    q = args.quick
+    args.batches = args.batches or (4 if q else 10)
+    args.rounds = args.rounds or (1 if q else 3)
+    args.rollout_steps = args.rollout_steps or (30 if q else 300)
+    args.batched_steps = args.batched_steps or (2 if q else 10)
+    args.profile_steps = 2 if q else 3
+    args.lightning_warmup = 2 if q else 3
+    args.lightning_steps = 3 if q else 10
+    args.mpm_batched = not q
+    return args
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Every measurement; returns the results dictionary."""
+    from vdgns.data import VideoStateDataModule
+    from vdgns.modules import VDGNS
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    machine = machine_info()
+    root = ensure_data(args.root)
+    dm = VideoStateDataModule(root=str(root), batch_size=8)
+    dm.setup("fit")
+    print(f"reading {args.batches} training batches ...", flush=True)
+    raws, data = real_batches(dm, args.batches)
+    print("(a) graphs ...", flush=True)
+    graphs = bench_graphs(dm, raws, args.rounds + 2)
+    e = int(round(graphs["edges_per_state"] * 8))
+    frames = 8 * int(raws[0]["video"].shape[1])
+    rounds = 5 if args.quick else 9
+    rates = {
+        "gns": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
+        "video": group_rate([(frames, 12288, 256), (12288, frames, 256)], rounds),
+    }
+    print("(b) training ...", flush=True)
+    training = bench_training(dm, raws, rates, args)
+    print("(c) rollouts ...", flush=True)
+    torch.manual_seed(0)
+    model = VDGNS()
+    model.set_stats(dm.stats)
+    opt = make_optimizer(model)
+    for b in [dm.make_batch(r, dm.noise) for r in raws]:
+        compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
+    rollout = bench_rollouts(dm, model, args)
+    print("(d) evaluation ...", flush=True)
+    evaluation = bench_evaluation(dm, model)
+    return {
+        "root": str(root),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "quick": args.quick,
+        "machine": machine,
+        "loadavg_after": load_average(),
+        "data": data,
+        "graphs": graphs,
+        "rates": rates,
+        "training": training,
+        "rollout": rollout,
+        "evaluation": evaluation,
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = configure(build_parser().parse_args(argv))
+    warnings.filterwarnings("ignore")  # Lightning's advice (num_workers, ...) is not a result
+    logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    try:
+        res = run(args)
+    except BenchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print()
+    print(format_report(res))
+    path = update_results("vdgns", res, args.json)
+    print(f"\nresults: {path} (key 'vdgns')")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

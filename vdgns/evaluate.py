@@ -1,0 +1,240 @@
+"""``python -m vdgns.evaluate --run-id ID [--tracking-uri URI] [--checkpoint PATH]
+[--data-root DIR] [--preset paper|tiny]``
+
+Re-runs the paper's evaluation (:mod:`vdgns.callbacks`) on a trained run and logs it into that
+same MLflow run: the model is the run's logged model (``runs:/ID/model``; else its best
+checkpoint artifact) or ``--checkpoint``; the data folder is the run's ``data.root`` parameter
+unless given, with the run's other ``data.*`` settings; the evaluation sizes are those of the
+preset (the run's ``preset`` tag by default) in ``conf/fit/``. Examples::
+
+    python -m vdgns.evaluate --run-id 0123abcd...
+    python -m vdgns.evaluate --run-id 0123abcd... --preset tiny --data-root data/tiny
+    python -m vdgns.evaluate --run-id 0123abcd... --checkpoint checkpoints/1/0123abcd.../best.ckpt
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+from vdgns import tracking
+from vdgns.fit import PRESETS, UsageError
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m vdgns.evaluate",
+        description="Evaluate a trained vdgns/baseline run (Table 1, Figure 1, rollouts) and "
+        "log the results into the same MLflow run.",
+    )
+    p.add_argument("--run-id", required=True, help="the MLflow run to evaluate and log into")
+    p.add_argument(
+        "--tracking-uri",
+        default=None,
+        help=f"MLflow store (default $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
+    )
+    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
+    p.add_argument("--data-root", default=None, help="data folder (default: the run's data.root)")
+    p.add_argument(
+        "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
+    )
+    p.add_argument("--accelerator", default="auto", help="Lightning accelerator (auto, cpu, gpu)")
+    p.add_argument(
+        "--limit-test-batches",
+        type=float,
+        default=1.0,
+        help="fraction (or number) of test batches of the test loop's test/* metrics",
+    )
+    return p.parse_args(argv)
+
+
+# ---------------------------------------------------------------------------- the model
+
+
+def checkpoint_model_name(path: Path) -> str:
+    """ "vdgns" or "baseline": a checkpoint with video encoder weights is a VDGNS one."""
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same answer
+        raise UsageError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not state:
+        raise UsageError(f"{path} is not a Lightning checkpoint of vdgns.fit (no state_dict)")
+    return "vdgns" if any(k.startswith("video_encoder.") for k in state) else "baseline"
+
+
+def load_model(uri: str, run, checkpoint: str | None):
+    """The run's model: ``--checkpoint``, else ``runs:/ID/model``, else a checkpoint artifact."""
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    from vdgns.modules import MODELS
+
+    run_id, tag = run.info.run_id, run.data.tags.get("model")
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise UsageError(f"--checkpoint {path} does not exist")
+        kind = checkpoint_model_name(path)
+        if tag is not None and kind != tag:
+            raise UsageError(
+                f"--checkpoint {path} is a {kind} checkpoint but run {run_id} is a {tag} run: "
+                f"pass a checkpoint of this run, or the run id of that checkpoint"
+            )
+        return MODELS[kind].load_from_checkpoint(path, map_location="cpu", weights_only=False)
+    mlflow.set_tracking_uri(uri)
+    try:
+        model = mlflow.pytorch.load_model(f"runs:/{run_id}/model", map_location="cpu")
+    except (MlflowException, OSError):
+        model = _model_from_checkpoint_artifact(uri, run, tag)
+    if tag is not None and getattr(model, "model_name", None) != tag:
+        raise UsageError(f"the model of run {run_id} is not a {tag} model")
+    return model
+
+
+def _model_from_checkpoint_artifact(uri: str, run, tag: str | None):
+    import mlflow
+
+    from vdgns.modules import MODELS
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run_id = run.info.run_id
+    try:
+        names = [Path(a.path).name for a in client.list_artifacts(run_id, "checkpoints")]
+    except Exception:  # noqa: BLE001 - an unreachable artifact store: no checkpoint either
+        names = []
+    ckpts = sorted(n for n in names if n.endswith(".ckpt"))
+    if not ckpts:
+        raise UsageError(
+            f"run {run_id} has no logged model (runs:/{run_id}/model) and no checkpoint "
+            f"artifact: pass --checkpoint PATH"
+        )
+    name = next((n for n in ckpts if n.startswith("best")), ckpts[-1])
+    local = Path(client.download_artifacts(run_id, f"checkpoints/{name}", tempfile.mkdtemp()))
+    kind = checkpoint_model_name(local)
+    if tag is not None and kind != tag:
+        raise UsageError(f"checkpoint {name} of run {run_id} is a {kind} one, the run a {tag}")
+    return MODELS[kind].load_from_checkpoint(local, map_location="cpu", weights_only=False)
+
+
+# ---------------------------------------------------------------------------- the data
+
+
+def _param_value(text: str):
+    """A logged parameter back to its value ("None" -> None, "3" -> 3, "data/x" -> "data/x")."""
+    text = {"None": "null", "True": "true", "False": "false"}.get(text, text)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def datamodule_from_run(params: dict[str, str], root: str | None):
+    """The run's :class:`VideoStateDataModule` (its ``data.*`` parameters), at ``root`` if given."""
+    from vdgns.data import DataError, VideoStateDataModule, resolve_root
+
+    kwargs = {}
+    for name in inspect.signature(VideoStateDataModule.__init__).parameters:
+        if name == "noise":
+            noise = {
+                k.split(".", 2)[2]: _param_value(v)
+                for k, v in params.items()
+                if k.startswith("data.noise.")
+            }
+            if noise:
+                kwargs["noise"] = noise
+        elif f"data.{name}" in params:
+            kwargs[name] = _param_value(params[f"data.{name}"])
+    if root is not None:
+        kwargs["root"] = root
+    if "root" not in kwargs:
+        raise UsageError("the run has no data.root parameter: pass --data-root DIR")
+    path = resolve_root(kwargs["root"])
+    if not path.is_dir():
+        where = "--data-root" if root is not None else "the run's data.root parameter"
+        raise DataError(
+            f"data folder {path} ({where}) does not exist: pass --data-root DIR, or make it "
+            f"with `make data PRESET=<preset>`"
+        )
+    kwargs["root"] = str(path)
+    kwargs["num_workers"] = 0
+    return VideoStateDataModule(**kwargs)
+
+
+def _last_step(uri: str, run_id: str) -> int | None:
+    """The run's last training step (the step the evaluation is logged at), if known."""
+    import mlflow
+
+    history = mlflow.MlflowClient(tracking_uri=uri).get_metric_history(run_id, "train/loss")
+    return max((m.step for m in history), default=None)
+
+
+# ---------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> dict[str, list[str]]:
+    """Evaluate; returns ``{callback key: names logged}``."""
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    tracking.configure_client()
+    tracking.check_reachable(uri)
+    run = tracking.get_run(uri, args.run_id)
+    tags = run.data.tags
+    preset = args.preset or (tags.get("preset") if tags.get("preset") in PRESETS else "paper")
+    dm = datamodule_from_run(run.data.params, args.data_root)
+    model = load_model(uri, run, args.checkpoint)
+
+    import lightning as L
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    from vdgns.callbacks import default_callbacks
+
+    callbacks = default_callbacks(preset)
+    step = _last_step(uri, args.run_id)
+    for cb in callbacks:
+        cb.log_step = step
+    logger = MLFlowLogger(tracking_uri=uri, run_id=args.run_id)
+    trainer = L.Trainer(
+        logger=logger,
+        callbacks=callbacks,
+        accelerator=args.accelerator,
+        devices=1,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_test_batches=args.limit_test_batches,
+    )
+    print(f"evaluating {tags.get('model')} run {args.run_id} on {dm.root} (preset {preset})")
+    trainer.test(model, datamodule=dm, verbose=False)
+
+    logged = {cb.key: cb.logged for cb in callbacks}
+    for cb in callbacks:
+        if not cb.applies(model):
+            print(f"  {cb.key:<11} n/a for {model.model_name}")
+            continue
+        names = [n for n in cb.logged if n.startswith("evaluation/")]
+        n_metrics = len(set(cb.logged) - set(names))
+        status = "FAILED (see evaluation/errors)" if cb.result is None else f"{cb.seconds:6.1f} s"
+        print(f"  {cb.key:<11} {status}  {n_metrics:3d} metrics  {', '.join(names)}")
+    print(f"\nlogged into MLflow run {args.run_id} [{uri}]")
+    exp = run.info.experiment_id
+    print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{args.run_id}")
+    return logged
+
+
+def cli_main() -> int:
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())
