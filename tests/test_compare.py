@@ -25,12 +25,30 @@ FAKE_MSE = {
 }
 
 
-def fit_run(model: str, data: Path, root: Path, *extra: str) -> str:
-    """A real, very short ``vdgns.fit`` run into ``sqlite:///<root>/mlflow.db``; its id."""
+#: The evaluation callbacks that make the JSON ``vdgns.compare`` reads, sized for a second.
+EVALUATION = """
+trainer:
+  callbacks:
+    - class_path: vdgns.callbacks.OneStepMSE
+      init_args: {state_stride: 60}
+    - class_path: vdgns.callbacks.Rollout
+      init_args: {steps: 4, max_trajectories: 4, n_animations: 1, gif_stride: 2}
+    - class_path: vdgns.callbacks.Figure1
+"""
+
+
+def fit_run(model: str, data: Path, root: Path, *extra: str, evaluate: bool = True) -> str:
+    """A real, very short ``vdgns.fit`` run into ``sqlite:///<root>/mlflow.db``; its id.
+
+    With ``evaluate`` the real evaluation callbacks (:data:`EVALUATION`) run at the end.
+    """
+    config = root / "evaluation.yaml"
+    config.write_text(EVALUATION)
     return fit.main(
         [
             "--model", model,
             "--preset", "tiny",
+            *(["--config", str(config)] if evaluate else ["--evaluate", "false"]),
             "--data.root", str(data),
             "--mlflow.tracking_uri", f"sqlite:///{root}/mlflow.db",
             "--checkpoint_dir", str(root / "checkpoints"),
@@ -77,16 +95,16 @@ def read_one_step(uri: str, run_id: str) -> dict:
 
 @pytest.fixture(scope="module")
 def store(tiny_data, tmp_path_factory):
-    """Two baseline runs (an old one first) and a VDGNS run, each with evaluation JSON."""
+    """An old baseline run (known JSON), then a VDGNS and a baseline run (real evaluation)."""
     root = tmp_path_factory.mktemp("compare")
     uri = f"sqlite:///{root}/mlflow.db"
-    old = fit_run("baseline", tiny_data, root)
+    old = fit_run("baseline", tiny_data, root, evaluate=False)
     vdgns = fit_run("vdgns", tiny_data, root)
     baseline = fit_run("baseline", tiny_data, root)
     ensure_evaluation(uri, old, "baseline", scale=2.0)
-    ensure_evaluation(uri, vdgns, "vdgns")
+    ensure_evaluation(uri, vdgns, "vdgns")  # no-ops when the evaluation callbacks logged them
     ensure_evaluation(uri, baseline, "baseline")
-    bare = fit_run("vdgns", tiny_data, root, "--evaluate", "false", "--mlflow.experiment", "bare")
+    bare = fit_run("baseline", tiny_data, root, "--mlflow.experiment", "bare", evaluate=False)
     return {"uri": uri, "root": root, "vdgns": vdgns, "baseline": baseline, "old": old,
             "bare": bare}  # fmt: skip
 
@@ -169,7 +187,7 @@ def test_compare_errors(store, capsys):
         compare.compare(uri, vdgns_run="nope", log=False)
     with pytest.raises(TrackingError, match="is a baseline run, but --vdgns needs a vdgns run"):
         compare.compare(uri, vdgns_run=store["baseline"], log=False)
-    with pytest.raises(TrackingError, match="no FINISHED baseline run in experiment 'bare'"):
+    with pytest.raises(TrackingError, match="no FINISHED vdgns run in experiment 'bare'"):
         compare.compare(uri, experiment="bare", log=False)
     with pytest.raises(TrackingError, match="no FINISHED vdgns run in experiment 'elsewhere'"):
         compare.compare(uri, experiment="elsewhere", log=False)
@@ -178,7 +196,7 @@ def test_compare_errors(store, capsys):
         compare.MissingEvaluation,
         match=rf"run {bare} has no evaluation/one_step.json.*python -m vdgns.evaluate --run-id {bare}",
     ):
-        compare.compare(uri, vdgns_run=bare, baseline_run=store["baseline"], log=False)
+        compare.compare(uri, vdgns_run=store["vdgns"], baseline_run=bare, log=False)
     # through the command line: one line on stderr, exit status 2
     capsys.readouterr()
     with pytest.raises(SystemExit) as e:

@@ -24,8 +24,8 @@ def runs(tiny_data, tmp_path_factory):
     root = tmp_path_factory.mktemp("simulate")
     return {
         "uri": f"sqlite:///{root}/mlflow.db",
-        "vdgns": fit_run("vdgns", tiny_data, root, "--evaluate", "false"),
-        "baseline": fit_run("baseline", tiny_data, root, "--evaluate", "false"),
+        "vdgns": fit_run("vdgns", tiny_data, root, evaluate=False),
+        "baseline": fit_run("baseline", tiny_data, root, evaluate=False),
         "data": tiny_data,
     }
 

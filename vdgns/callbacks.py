@@ -739,20 +739,27 @@ class Figure1(EvaluationCallback):
         sink.figure(fig, "figure1")
 
 
-def default_callbacks(preset: str = "paper") -> list[EvaluationCallback]:
+def default_callbacks(
+    preset: str = "paper", config: str | Path | None = None
+) -> list[EvaluationCallback]:
     """The evaluation callbacks of a preset, as configured in ``conf/fit/`` (``vdgns.fit``'s).
 
-    Reads ``trainer.callbacks`` of ``default.yaml`` and, when it has one, of ``<preset>.yaml``
-    (a later list replaces the earlier one, as in jsonargparse) and instantiates the entries
-    of this module; the YAML files are the one place the sizes are set.
+    Reads ``trainer.callbacks`` of ``default.yaml``, then of ``<preset>.yaml`` and of the YAML
+    file ``config`` when they have one (a later list replaces the earlier one, as in
+    jsonargparse), and instantiates the entries of this module: the YAML files are the one
+    place the sizes are set.
     """
     from vdgns.fit import CONF, PRESETS, UsageError
 
     if preset not in PRESETS:
         raise UsageError(f"--preset {preset!r} is not known: choose one of {', '.join(PRESETS)}")
+    files = [CONF / "fit" / "default.yaml", CONF / "fit" / f"{preset}.yaml"]
+    if config is not None:
+        if not Path(config).is_file():
+            raise UsageError(f"--config {config} does not exist")
+        files.append(Path(config))
     entries: list[dict] = []
-    for name in ("default", preset):
-        path = CONF / "fit" / f"{name}.yaml"
+    for path in files:
         if path.exists():
             cfg = yaml.safe_load(path.read_text()) or {}
             entries = (cfg.get("trainer") or {}).get("callbacks") or entries

@@ -1,11 +1,12 @@
 """``python -m vdgns.evaluate --run-id ID [--tracking-uri URI] [--checkpoint PATH]
-[--data-root DIR] [--preset paper|tiny]``
+[--data-root DIR] [--preset paper|tiny] [--config FILE]``
 
 Re-runs the paper's evaluation (:mod:`vdgns.callbacks`) on a trained run and logs it into that
 same MLflow run: the model is the run's logged model (``runs:/ID/model``; else its best
 checkpoint artifact) or ``--checkpoint``; the data folder is the run's ``data.root`` parameter
 unless given, with the run's other ``data.*`` settings; the evaluation sizes are those of the
-preset (the run's ``preset`` tag by default) in ``conf/fit/``. Examples::
+preset (the run's ``preset`` tag by default) in ``conf/fit/``, or of the ``trainer.callbacks``
+list of ``--config``. Examples::
 
     python -m vdgns.evaluate --run-id 0123abcd...
     python -m vdgns.evaluate --run-id 0123abcd... --preset tiny --data-root data/tiny
@@ -17,12 +18,16 @@ from __future__ import annotations
 import argparse
 import inspect
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
 
 from vdgns import tracking
 from vdgns.fit import PRESETS, UsageError
+
+#: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
+STEP_KEYS = ("epoch", "train/loss", "val/loss")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -41,6 +46,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--data-root", default=None, help="data folder (default: the run's data.root)")
     p.add_argument(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
+    )
+    p.add_argument(
+        "--config",
+        default=None,
+        help="a YAML file whose trainer.callbacks list replaces the preset's (vdgns.fit layout)",
     )
     p.add_argument("--accelerator", default="auto", help="Lightning accelerator (auto, cpu, gpu)")
     p.add_argument(
@@ -168,11 +178,12 @@ def datamodule_from_run(params: dict[str, str], root: str | None):
 
 
 def _last_step(uri: str, run_id: str) -> int | None:
-    """The run's last training step (the step the evaluation is logged at), if known."""
+    """The run's last logged training step (the evaluation is logged at it), if any."""
     import mlflow
 
-    history = mlflow.MlflowClient(tracking_uri=uri).get_metric_history(run_id, "train/loss")
-    return max((m.step for m in history), default=None)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    steps = [m.step for key in STEP_KEYS for m in client.get_metric_history(run_id, key)]
+    return max(steps, default=None)
 
 
 # ---------------------------------------------------------------------------- main
@@ -182,6 +193,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     """Evaluate; returns ``{callback key: names logged}``."""
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     tracking.configure_client()
     tracking.check_reachable(uri)
     run = tracking.get_run(uri, args.run_id)
@@ -195,7 +207,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
 
     from vdgns.callbacks import default_callbacks
 
-    callbacks = default_callbacks(preset)
+    callbacks = default_callbacks(preset, args.config)
     step = _last_step(uri, args.run_id)
     for cb in callbacks:
         cb.log_step = step

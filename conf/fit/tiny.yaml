@@ -28,7 +28,7 @@ trainer:
     - class_path: vdgns.callbacks.Rollout
       init_args:
         start: 100
-        steps: 300
+        steps: 100                # to t = 2 s (a barely trained model piles particles up: slow)
         max_trajectories: 4       # one per material
         frame_stride: 10
         n_animations: 2
@@ -46,7 +46,7 @@ trainer:
         lengths: [5, 10, 20, 40, 80]
     - class_path: vdgns.callbacks.Linearity
       init_args:
-        n_interp: 10
+        n_interp: 5
         n_states: 2
     - class_path: vdgns.callbacks.FrictionSweep
       init_args:

@@ -1,0 +1,215 @@
+"""The evaluation callbacks end to end: ``python -m vdgns.fit`` (VDGNS and baseline, tiny preset,
+a few steps) logs every metric, figure, table, JSON and GIF into a real MLflow store, and
+``python -m vdgns.evaluate`` re-runs the evaluation into the same run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mlflow
+import pytest
+import yaml
+
+from vdgns import callbacks, evaluate, fit
+from vdgns.data import DataError
+from vdgns.schema import MATERIALS
+from vdgns.tracking import TrackingError
+
+# Sizes for seconds: the tiny preset's callbacks, smaller still. Figure1 comes first on purpose
+# (it must evaluate the others itself), and OneStepMSE also runs after every validation.
+FAST = [
+    {"class_path": "vdgns.callbacks.Figure1"},
+    {
+        "class_path": "vdgns.callbacks.OneStepMSE",
+        "init_args": {"state_stride": 60, "every_n_epochs": 1},
+    },
+    {
+        "class_path": "vdgns.callbacks.Rollout",
+        "init_args": {
+            "steps": 10,
+            "max_trajectories": 4,
+            "frame_stride": 5,
+            "n_animations": 2,
+            "gif_stride": 2,
+        },
+    },
+    {
+        "class_path": "vdgns.callbacks.NoiseRobustness",
+        "init_args": {"levels": [0.0, 0.5, 2.0], "state_stride": 100},
+    },
+    {"class_path": "vdgns.callbacks.LatentSpace", "init_args": {"grid_size": 20}},
+    {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [5, 20, 80]}},
+    {"class_path": "vdgns.callbacks.Linearity", "init_args": {"n_interp": 3, "n_states": 1}},
+    {"class_path": "vdgns.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
+]
+FIGURES = ["noise", "rollout", "latent", "silhouette", "linearity", "friction", "figure1"]
+JSONS = ["one_step", "rollout", "noise", "latent", "silhouette", "linearity", "friction"]
+VIDEO_ONLY = {"latent", "silhouette", "linearity"}
+
+
+@pytest.fixture(scope="module")
+def store(tiny_data, tmp_path_factory):
+    """Both models trained a few steps by ``vdgns.fit`` into one sqlite store."""
+    tmp = tmp_path_factory.mktemp("callbacks")
+    config = tmp / "fast.yaml"
+    checkpoint = {
+        "class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+        "init_args": {"monitor": "val/loss", "save_top_k": 1, "filename": "best"},
+    }
+    config.write_text(yaml.safe_dump({"trainer": {"callbacks": [checkpoint, *FAST]}}))
+    uri = f"sqlite:///{tmp}/mlflow.db"
+    runs = {}
+    for model in ("vdgns", "baseline"):
+        runs[model] = fit.main(
+            [
+                "--model", model, "--preset", "tiny", "--config", str(config),
+                "--data.root", str(tiny_data), "--mlflow.tracking_uri", uri,
+                "--checkpoint_dir", str(tmp / "checkpoints"),
+                "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "4",
+                "--trainer.limit_val_batches", "1", "--trainer.limit_test_batches", "1",
+                "--trainer.enable_progress_bar", "false",
+            ]
+        )  # fmt: skip
+    return {"uri": uri, "runs": runs, "config": config, "tmp": tmp}
+
+
+def artifacts(client, run_id: str, path: str = "evaluation") -> set[str]:
+    out = set()
+    for a in client.list_artifacts(run_id, path):
+        out |= artifacts(client, run_id, a.path) if a.is_dir else {a.path}
+    return out
+
+
+def load_json(client, run_id: str, path: str, tmp: Path) -> dict:
+    return json.loads(Path(client.download_artifacts(run_id, path, str(tmp))).read_text())
+
+
+@pytest.mark.parametrize("model", ["vdgns", "baseline"])
+def test_fit_logs_every_result(model, store, tmp_path):
+    client = mlflow.MlflowClient(tracking_uri=store["uri"])
+    run_id = store["runs"][model]
+    video = model == "vdgns"
+    arts = artifacts(client, run_id)
+    assert not any(a.startswith("evaluation/errors") for a in arts), arts
+    expect = {"evaluation/table1.md", "evaluation/table1.csv"}
+    expect |= {f"evaluation/{k}.json" for k in JSONS if video or k not in VIDEO_ONLY}
+    expect |= {f"evaluation/{k}.png" for k in FIGURES if video or k not in VIDEO_ONLY}
+    assert expect <= arts, expect - arts
+    if video:
+        assert "evaluation/friction_latent.png" in arts
+    else:
+        assert not any(f"evaluation/{k}." in a for k in VIDEO_ONLY for a in arts)
+    gifs = sorted(a for a in arts if a.startswith("evaluation/rollouts/") and a.endswith(".gif"))
+    assert len(gifs) == 2 and "_water_" in gifs[0] and "_snow_" in gifs[1]
+
+    metrics = client.get_run(run_id).data.metrics
+    keys = ["eval/one_step_mse", "eval/rollout_diverged", "eval/friction_mse"]
+    for m in MATERIALS:
+        keys += [f"eval/one_step_mse/{m}", f"eval/one_step_mse_std/{m}", f"eval/noise_increase/{m}"]
+        keys += [f"eval/rollout_w1_mean/{m}", f"eval/rollout_diverged/{m}"]
+        if video:
+            keys.append(f"eval/encoding_variance/{m}")
+    if video:
+        keys += ["eval/silhouette", "eval/linearity_r2_min", "eval/latent_explained_variance/pc1"]
+    assert not set(keys) - set(metrics), set(keys) - set(metrics)
+    assert video == ("eval/silhouette" in metrics)
+
+    def steps(key):
+        return [m.step for m in client.get_metric_history(run_id, key)]
+
+    assert steps("eval/noise_increase/water") == [0, 1, 2]  # step = level index
+    assert steps("eval/friction_mse") == [0, 1, 2]  # step = angle index
+    assert len(steps("eval/one_step_mse/water")) == 2  # every_n_epochs=1: validation and test
+    if video:
+        assert sorted(steps("eval/silhouette")) == [5, 20, 80]  # step = frames
+    noise = client.get_metric_history(run_id, "eval/noise_increase/water")
+    assert noise[0].value == 0.0
+
+    # the JSON contract vdgns.compare reads
+    one = load_json(client, run_id, "evaluation/one_step.json", tmp_path)
+    assert one["model"] == model and set(one) == {"model", *MATERIALS}
+    for m in MATERIALS:
+        row = one[m]
+        assert {"mean", "std", "ci95", "count"} <= set(row) and row["count"] > 0
+        assert row["mean"] == pytest.approx(metrics[f"eval/one_step_mse/{m}"])
+        assert ("encoding_variance" in row) == video
+    roll = load_json(client, run_id, "evaluation/rollout.json", tmp_path)
+    assert roll["model"] == model and len(roll["time"]) == 3  # frames 0, 5 and the last (9)
+    assert roll["time"][0] == pytest.approx(1.01) and roll["time"][-1] == pytest.approx(1.10)
+    assert list(roll["materials"]) == list(MATERIALS)
+    for s in roll["materials"].values():
+        assert {"mean", "std", "ci95", "count", "n_diverged"} <= set(s)
+        assert len(s["mean"]) == len(s["std"]) == len(s["ci95"]) == 3
+        assert s["count"] + s["n_diverged"] == 1
+    friction = load_json(client, run_id, "evaluation/friction.json", tmp_path)
+    assert friction["angles"] == [0.0, 22.5, 45.0] and ("points_2d" in friction) == video
+    table = Path(client.download_artifacts(run_id, "evaluation/table1.md", str(tmp_path)))
+    assert "| water |" in table.read_text() and "95% CI" in table.read_text()
+
+
+def test_evaluate_reruns_into_the_same_run(store, capsys):
+    uri, run_id = store["uri"], store["runs"]["baseline"]
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    before = len(client.get_metric_history(run_id, "eval/one_step_mse/sand"))
+    logged = evaluate.main(
+        ["--run-id", run_id, "--tracking-uri", uri, "--config", str(store["config"]),
+         "--limit-test-batches", "1"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert "logged into MLflow run" in out and "mlflow ui --backend-store-uri" in out
+    assert "evaluation/rollout.json" in logged["rollout"] and logged["latent"] == []
+    history = client.get_metric_history(run_id, "eval/one_step_mse/sand")
+    assert len(history) == before + 1
+    assert history[-1].step == history[0].step  # logged at the run's last training step
+    assert client.get_run(run_id).info.status == "FINISHED"
+
+
+def test_evaluate_errors(store, tmp_path, capsys, monkeypatch):
+    uri = store["uri"]
+    with pytest.raises(TrackingError, match="there is no MLflow run 'nope'"):
+        evaluate.main(["--run-id", "nope", "--tracking-uri", uri])
+    monkeypatch.setattr("sys.argv", ["vdgns.evaluate", "--run-id", "nope", "--tracking-uri", uri])
+    with pytest.raises(SystemExit) as e:
+        evaluate.cli_main()
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith("error: there is no MLflow run")
+    assert len(err.strip().splitlines()) == 1  # one line, no traceback
+
+    baseline_ckpt = next(
+        (store["tmp"] / "checkpoints").glob(f"*/{store['runs']['baseline']}/*.ckpt")
+    )
+    with pytest.raises(fit.UsageError, match="is a baseline checkpoint but run .* is a vdgns run"):
+        evaluate.main(
+            ["--run-id", store["runs"]["vdgns"], "--tracking-uri", uri,
+             "--checkpoint", str(baseline_ckpt)]
+        )  # fmt: skip
+    with pytest.raises(DataError, match="does not exist: pass --data-root"):
+        evaluate.main(
+            ["--run-id", store["runs"]["vdgns"], "--tracking-uri", uri,
+             "--data-root", str(tmp_path / "nowhere")]
+        )  # fmt: skip
+
+
+def test_preset_callbacks():
+    paper = {type(cb).__name__: cb for cb in callbacks.default_callbacks("paper")}
+    tiny = {type(cb).__name__: cb for cb in callbacks.default_callbacks("tiny")}
+    names = ["OneStepMSE", "Rollout", "NoiseRobustness", "LatentSpace", "Silhouette"]
+    names += ["Linearity", "FrictionSweep", "Figure1"]
+    assert list(paper) == list(tiny) == names
+    assert paper["OneStepMSE"].state_stride == 1 and paper["Rollout"].steps == 300
+    assert paper["Rollout"].max_trajectories is None and paper["Linearity"].n_interp == 10
+    assert paper["NoiseRobustness"].levels == (0.0, 0.1, 0.25, 0.5, 1.0, 2.0)
+    assert paper["Silhouette"].lengths == (5, 10, 20, 40, 80)
+    assert tiny["OneStepMSE"].state_stride > 1 and tiny["Rollout"].max_trajectories == 4
+    assert all(cb.every_n_epochs is None for cb in paper.values())
+    # tiny.yaml repeats default.yaml's other callbacks (a list replaces the earlier one)
+    conf = Path(fit.CONF) / "fit"
+    lists = [
+        [c for c in yaml.safe_load((conf / f).read_text())["trainer"]["callbacks"]
+         if not c["class_path"].startswith("vdgns.")]
+        for f in ("default.yaml", "tiny.yaml")
+    ]  # fmt: skip
+    assert lists[0] == lists[1] and len(lists[0]) == 3
+    with pytest.raises(fit.UsageError, match="--preset 'huge' is not known"):
+        callbacks.default_callbacks("huge")

@@ -1,0 +1,211 @@
+"""vdgns.evaluation on the real tiny data set with VDGNS and baseline models trained a few steps:
+shapes and keys of every result, batching against one-state graphs, rollouts against a
+hand-made first step, divergence counted, the linearity matrix, the noise study."""
+
+from __future__ import annotations
+
+import copy
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from vdgns import evaluation, metrics
+from vdgns.data import VideoStateDataModule, collate
+from vdgns.features import build_graph
+from vdgns.models import semi_implicit_euler
+from vdgns.modules import VDGNS, Baseline
+from vdgns.schema import MATERIALS
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_data) -> VideoStateDataModule:
+    return VideoStateDataModule(root=str(tiny_data), batch_size=8)
+
+
+@pytest.fixture(scope="module")
+def models(dm) -> dict:
+    """A VDGNS and a baseline trained for a few steps (real Trainer, no logger)."""
+    out = {}
+    for cls in (VDGNS, Baseline):
+        L.seed_everything(0)
+        model = cls(lr=1e-3)
+        trainer = L.Trainer(
+            max_steps=8,
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            limit_val_batches=0,
+        )
+        trainer.fit(model, datamodule=dm)
+        out[cls.model_name] = model
+    return out
+
+
+@pytest.mark.parametrize("name", ["vdgns", "baseline"])
+def test_one_step_shapes_and_table(name, models, dm):
+    model = models[name]
+    res = evaluation.one_step(model, dm, state_stride=40)
+    ds = dm.dataset("test", 40)
+    assert res.mse.shape == (len(ds),) and np.isfinite(res.mse).all() and (res.mse > 0).all()
+    assert set(res.material.tolist()) == set(range(4))
+    # class-matched pairing with a video of another trajectory
+    assert (res.video_trajectory != res.trajectory).all()
+    assert np.array_equal(ds.material_index[res.video_trajectory], res.material)
+    table = res.table()
+    assert list(table) == list(MATERIALS)
+    assert sum(row["count"] for row in table.values()) == len(ds)
+    assert all(row["std"] > 0 and row["ci95"] > 0 for row in table.values())
+    if name == "vdgns":
+        assert res.encodings.shape == (ds.n_traj, 4)
+        assert all(row["encoding_variance"] >= 0 for row in table.values())
+    else:
+        assert res.encodings is None and "encoding_variance" not in table["water"]
+    # the same seed pairs the same videos; the model is left in training mode as it was
+    again = evaluation.one_step(model, dm, state_stride=40)
+    np.testing.assert_array_equal(again.video_trajectory, res.video_trajectory)
+    np.testing.assert_allclose(again.mse, res.mse, rtol=1e-6)
+    assert model.training
+
+
+@pytest.mark.parametrize("name", ["vdgns", "baseline"])
+def test_batched_one_step_equals_the_training_step_of_each_state(name, models, dm):
+    """Many states in one graph give each state's MSE as the module computes it alone."""
+    model = models[name]
+    res = evaluation.one_step(model, dm, state_stride=40)
+    ds = dm.dataset("test", 40)
+    model.eval()
+    for i in (0, len(ds) // 2, len(ds) - 1):
+        sample = ds[i * ds.n_traj + int(res.video_trajectory[i])]  # reads the real video
+        assert sample["frame"] == res.frame[i]
+        with torch.no_grad():
+            _, mse = model.model_step(dm.make_batch(collate([sample])))
+        np.testing.assert_allclose(res.mse[i], float(mse[0]), rtol=1e-4)
+    model.train()
+
+
+def test_noise_robustness(models, dm):
+    model = models["vdgns"]
+    res = evaluation.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
+    assert res.levels == [0.0, 1.0, 2.0]  # level 0 added
+    assert list(res.increase) == list(MATERIALS)
+    for m in MATERIALS:
+        assert res.increase[m][0] == 0.0
+        assert res.mse[m][1] != res.mse[m][0]  # the noise reaches the inputs
+        expected = 100 * (res.mse[m][2] / res.mse[m][0] - 1)
+        assert res.increase[m][2] == pytest.approx(expected)
+    clean = evaluation.one_step(model, dm, state_stride=80).table()
+    for m in MATERIALS:
+        assert res.mse[m][0] == pytest.approx(clean[m]["mean"], rel=1e-6)
+    again = evaluation.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
+    for m in MATERIALS:  # seeded
+        assert again.mse[m] == pytest.approx(res.mse[m], rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["vdgns", "baseline"])
+def test_rollouts(name, models, dm):
+    model = models[name]
+    res = evaluation.rollouts(model, dm, steps=12, frame_stride=5, keep=8)
+    ds = dm.dataset("test")
+    assert res.curves.shape == (ds.n_traj, 4)  # frames 0, 5, 10 and the last (11)
+    np.testing.assert_allclose(res.time, [1.01, 1.06, 1.11, 1.12])
+    assert sorted(res.names) == sorted(ds.names)
+    assert list(res.summary) == list(MATERIALS)
+    assert sum(s["count"] + s["n_diverged"] for s in res.summary.values()) == ds.n_traj
+    assert all(s["mean"].shape == (4,) for s in res.summary.values())
+    k = [ds.names.index(n) for n in res.names]
+    assert (res.video_trajectory != np.array(k)).all()  # a video of another trajectory
+    assert np.array_equal(ds.material_index[res.video_trajectory], res.material)
+    # the first predicted frame, by hand: x_101 = x_100 + (x_100 - x_99) + a(x_97..x_100)
+    for r, a in enumerate(res.animations):
+        pos = torch.from_numpy(ds.file[a["name"]]["position"][97:102])  # x_97 .. x_101
+        window = pos[:4].transpose(0, 1)
+        graph = build_graph(window, torch.zeros(len(window), dtype=torch.long), model.stats)
+        with torch.no_grad():
+            if name == "vdgns":
+                video = torch.from_numpy(ds.read_video(int(res.video_trajectory[r])))[None]
+                enc = model.encode_video(video)
+            else:
+                enc = model.one_hot(torch.tensor([int(res.material[r])]))
+            acc = model.predict_acceleration(graph, enc)
+        first, _ = semi_implicit_euler(graph.position, graph.velocity, acc)
+        np.testing.assert_allclose(a["pred"][0], first.numpy(), atol=1e-6)
+        np.testing.assert_array_equal(a["true"][0], pos[4].numpy())
+        # W1 of the first frame is at most the mean displacement between prediction and truth
+        w1 = res.curves[r, 0]
+        assert w1 == pytest.approx(metrics.wasserstein(a["true"][0], a["pred"][0]))
+        assert 0 < w1 <= np.linalg.norm(a["pred"][0] - a["true"][0], axis=1).mean() + 1e-9
+        assert w1 < 1e-2  # one step from the true window stays close to the truth
+    assert (res.curves[:, -1] >= res.curves[:, 0]).all()  # errors grow over the rollout
+
+
+def test_steps_are_cut_to_the_data(models, dm):
+    res = evaluation.rollouts(models["baseline"], dm, start=390, steps=300, frame_stride=100)
+    assert res.steps == 9 and res.time[-1] == pytest.approx(3.99)
+
+
+def test_diverged_rollouts_are_counted_not_averaged(models, dm):
+    wild = copy.deepcopy(models["baseline"])
+    wild.acc_std.mul_(1e4)  # accelerations 1e4 times too large: particles fly out of the box
+    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1)
+    assert res.diverged.all()
+    assert not np.isfinite(res.curves).all(axis=1).any()
+    for s in res.summary.values():
+        assert s["count"] == 0 and s["n_diverged"] == 2 and np.isnan(s["mean"]).all()
+    # a finite rollout above max_error counts as diverged too
+    calm = evaluation.rollouts(models["baseline"], dm, steps=20, frame_stride=5, max_error=0.0)
+    assert sum(s["n_diverged"] for s in calm.summary.values()) == calm.curves.shape[0]
+
+
+def test_latent_space(models, dm):
+    res = evaluation.latent_space(models["vdgns"], dm, grid_size=30)
+    assert res.encodings.shape == (8, 4) and res.points_2d.shape == (8, 2)
+    assert list(res.levels) == list(MATERIALS) == list(res.encoding_variance)
+    np.testing.assert_allclose(res.pca.transform(res.encodings), res.points_2d)
+    with pytest.raises(ValueError, match="needs a VDGNS model"):
+        evaluation.latent_space(models["baseline"], dm)
+
+
+def test_silhouette_vs_length(models, dm):
+    model = models["vdgns"]
+    res = evaluation.silhouette_vs_length(model, dm, lengths=(5, 20, 80, 200))
+    assert list(res.scores) == [5, 20, 80]  # 200 frames is longer than the videos
+    assert all(-1 <= v <= 1 for v in res.scores.values()) and res.fps == 20
+    # a cut video encodes as the whole one read up to that frame (the encoder is causal)
+    ds = dm.dataset("test")
+    full = torch.from_numpy(np.stack([ds.read_video(k) for k in range(ds.n_traj)]))
+    with torch.no_grad():
+        cut = model.encode_video(full[:, :20])
+        by_length = model.encode_video(full, lengths=torch.full((ds.n_traj,), 20))
+    torch.testing.assert_close(cut, by_length, atol=1e-5, rtol=0)
+    expected = metrics.silhouette(cut.double().numpy(), ds.material_index)
+    assert res.scores[20] == pytest.approx(expected, abs=1e-5)
+
+
+def test_linearity(models, dm):
+    res = evaluation.linearity(models["vdgns"], dm, n_interp=4, n_states=2)
+    assert res.materials == list(MATERIALS) and res.r2.shape == (4, 4)
+    np.testing.assert_array_equal(np.diag(res.r2), 1.0)
+    np.testing.assert_allclose(res.r2, res.r2.T)
+    assert np.isfinite(res.r2).all() and (res.r2 <= 1).all()
+    assert res.off_diagonal().shape == (12,)
+    assert res.mean_encodings.shape == (4, 4)
+
+
+@pytest.mark.parametrize("name", ["vdgns", "baseline"])
+def test_friction_sweep(name, models, dm):
+    model = models[name]
+    res = evaluation.friction_sweep(model, dm, state_stride=30)
+    ds = dm.dataset("sweep", 30)
+    np.testing.assert_allclose(res.angles, np.unique(ds.friction_angle))
+    assert res.count.sum() == len(ds) and res.mean.shape == res.std.shape == (3,)
+    assert np.isfinite(res.mean).all() and (res.mean > 0).all()
+    if name == "vdgns":
+        assert res.encodings.shape == (3, 4) and res.points_2d.shape == (3, 2)
+        assert res.reference_points.shape == (8, 2)
+    else:  # the sand one-hot at every angle: the one-step MSE of the sweep split itself
+        assert res.encodings is None
+        plain = evaluation.one_step(model, dm, split="sweep", state_stride=30)
+        np.testing.assert_allclose(res.mse, plain.mse, rtol=1e-6)
