@@ -735,7 +735,7 @@ class Figure1(EvaluationCallback):
 
     def write(self, sink, result, trainer, pl_module) -> None:
         fig = plots.plot_figure1(result)
-        fig.suptitle(f"{pl_module.model_name}: Figure 1 (step {trainer.global_step})")
+        fig.suptitle(f"{pl_module.model_name}: Figure 1 (step {sink.step})")
         sink.figure(fig, "figure1")
 
 

@@ -30,6 +30,11 @@ from vdgns.fit import PRESETS, UsageError
 STEP_KEYS = ("epoch", "train/loss", "val/loss")
 
 
+def _batches(text: str) -> int | float:
+    """Lightning's limit convention: "3" is three batches, "0.5" half of them, "1.0" all."""
+    return int(text) if text.isdigit() else float(text)
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m vdgns.evaluate",
@@ -55,9 +60,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--accelerator", default="auto", help="Lightning accelerator (auto, cpu, gpu)")
     p.add_argument(
         "--limit-test-batches",
-        type=float,
+        type=_batches,
         default=1.0,
-        help="fraction (or number) of test batches of the test loop's test/* metrics",
+        help="test batches of the test loop's test/* metrics: a fraction (1.0 = all) or a count",
     )
     return p.parse_args(argv)
 
