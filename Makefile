@@ -69,6 +69,10 @@ format: install ## ruff format and autofix
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
+bench: install ## time graphs, training vs the matmul floor, rollouts (vdgns.bench ARGS), then bench-data
+	$(BIN)/python -m vdgns.bench $(ARGS)
+	$(BIN)/python -m data_gen.bench $(filter --quick,$(ARGS))
+
 bench-data: install ## time the paper data set end to end against one trajectory per launch
 	$(BIN)/python -m data_gen.bench $(ARGS)
 

@@ -68,6 +68,7 @@ def store(tiny_data, tmp_path_factory):
                 "--checkpoint_dir", str(tmp / "checkpoints"),
                 "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "4",
                 "--trainer.limit_val_batches", "1", "--trainer.limit_test_batches", "1",
+                "--trainer.log_every_n_steps", "1",
                 "--trainer.enable_progress_bar", "false",
             ]
         )  # fmt: skip
@@ -213,3 +214,26 @@ def test_preset_callbacks():
     assert lists[0] == lists[1] and len(lists[0]) == 3
     with pytest.raises(fit.UsageError, match="--preset 'huge' is not known"):
         callbacks.default_callbacks("huge")
+
+
+def test_a_failing_result_does_not_stop_the_others(tiny_data):
+    """Without a logger the results are kept on the callbacks; one that fails only warns."""
+    import lightning as L
+
+    from vdgns.data import VideoStateDataModule
+    from vdgns.modules import VDGNS
+
+    broken = callbacks.Silhouette(lengths=[1000])  # longer than the 80-frame videos
+    table = callbacks.OneStepMSE(state_stride=100)
+    trainer = L.Trainer(
+        logger=False,
+        callbacks=[broken, table],
+        limit_test_batches=1,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
+    with pytest.warns(UserWarning, match="Silhouette: computing failed: ValueError: no video"):
+        trainer.test(VDGNS(), datamodule=VideoStateDataModule(root=str(tiny_data)), verbose=False)
+    assert broken.result is None and broken.fresh
+    assert table.result is not None and table.logged == []
+    assert set(table.result.table()) == set(MATERIALS)

@@ -474,8 +474,13 @@ def bench_rollouts(dm, model, args) -> dict:
 # --------------------------------------------------------------------------- (d) evaluation
 
 
-def bench_evaluation(dm, model) -> dict:
-    """The full evaluation of a paper run, when ``vdgns.callbacks.default_callbacks`` exists."""
+def bench_evaluation(dm, model, run_it: bool) -> dict:
+    """(d) The full evaluation of a paper run: ``default_callbacks("paper")`` at ``on_test_end``.
+
+    Runs ``Trainer.test`` (one test batch: the callbacks evaluate on the whole data sets
+    themselves) with the paper's evaluation callbacks and reports each one's time. Only with
+    ``run_it`` (``--evaluation``): it takes far longer than the rest of the benchmark.
+    """
     try:
         callbacks = importlib.import_module("vdgns.callbacks")
     except ImportError:
@@ -483,28 +488,31 @@ def bench_evaluation(dm, model) -> dict:
     factory = getattr(callbacks, "default_callbacks", None)
     if factory is None:
         return {"available": False, "note": "not available yet (no default_callbacks)"}
+    if not run_it:
+        return {
+            "available": True,
+            "ran": False,
+            "note": "not run: add --evaluation (minutes to tens of minutes on 2 cores)",
+        }
     import lightning as L
 
-    try:
-        cbs = factory()
-        trainer = L.Trainer(
-            accelerator="cpu",
-            devices=1,
-            max_steps=1,
-            limit_val_batches=0,
-            num_sanity_val_steps=0,
-            logger=False,
-            enable_checkpointing=False,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-            callbacks=list(cbs),
-        )
-        t0 = time.perf_counter()
-        trainer.fit(model, datamodule=dm)
-        trainer.test(model, datamodule=dm, verbose=False)
-        return {"available": True, "seconds": time.perf_counter() - t0}
-    except Exception as e:  # noqa: BLE001 - a slot for another module: report, do not fail
-        return {"available": False, "note": f"default_callbacks exists but failed here: {e!r}"}
+    cbs = list(factory("paper"))
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        limit_test_batches=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=cbs,
+    )
+    t0 = time.perf_counter()
+    trainer.test(model, datamodule=dm, verbose=False)
+    total = time.perf_counter() - t0
+    parts = {type(cb).__name__: float(getattr(cb, "seconds", float("nan"))) for cb in cbs}
+    failed = [type(cb).__name__ for cb in cbs if getattr(cb, "result", None) is None]
+    return {"available": True, "ran": True, "seconds": total, "parts_s": parts, "failed": failed}
 
 
 # --------------------------------------------------------------------------- report
@@ -593,11 +601,15 @@ def format_report(res: dict) -> str:
             f"{mp['batched_s']:.1f} s"
         )
     e = res["evaluation"]
-    lines += [
-        "",
-        "(d) full evaluation of a paper run: "
-        + (f"{e['seconds']:.1f} s" if e.get("available") else e["note"]),
-    ]
+    lines += ["", "(d) FULL EVALUATION OF A PAPER RUN (vdgns.callbacks.default_callbacks):"]
+    if e.get("ran"):
+        lines.append(f"    {e['seconds']:.0f} s in all (Trainer.test, model after a few steps)")
+        for k, v in e["parts_s"].items():
+            lines.append(f"      {k:<20} {v:8.1f} s")
+        if e["failed"]:
+            lines.append(f"    without a result (failed or not applicable): {e['failed']}")
+    else:
+        lines.append(f"    {e['note']}")
     return "\n".join(lines)
 
 
@@ -614,6 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, help="timing rounds over them (default 3, quick 1)")
     p.add_argument("--rollout-steps", type=int, help="steps of the single rollout (default 300)")
     p.add_argument("--batched-steps", type=int, help="steps of the batched rollout (default 10)")
+    p.add_argument(
+        "--evaluation", action="store_true", help="also time the full evaluation (d): long"
+    )
     p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
 
@@ -665,7 +680,7 @@ def run(args: argparse.Namespace) -> dict:
         compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
     rollout = bench_rollouts(dm, model, args)
     print("(d) evaluation ...", flush=True)
-    evaluation = bench_evaluation(dm, model)
+    evaluation = bench_evaluation(dm, model, args.evaluation)
     return {
         "root": str(root),
         "torch": torch.__version__,

@@ -225,15 +225,19 @@ class EvaluationCallback(Callback):
         self.fresh = True
         sink = _mlflow_sink(trainer, self.log_step)
         t0 = time.perf_counter()
+        self.result = None
         try:
             self.result = self.compute(trainer, pl_module)
             if sink is not None:
                 self.write(sink, self.result, trainer, pl_module)
         except Exception as e:  # noqa: BLE001 - report, and let the run end with its model
-            self.result = None
-            rank_zero_warn(f"{type(self).__name__}: evaluation failed: {type(e).__name__}: {e}")
+            what = "computing" if self.result is None else "logging"
+            rank_zero_warn(f"{type(self).__name__}: {what} failed: {type(e).__name__}: {e}")
             if sink is not None:
-                sink.text(traceback.format_exc(), f"errors/{self.key}.txt")
+                try:
+                    sink.text(traceback.format_exc(), f"errors/{self.key}.txt")
+                except Exception:  # noqa: BLE001 - the store itself is down: the warning says it
+                    pass
         self.seconds = time.perf_counter() - t0
         self.logged = [] if sink is None else sink.logged
         return self.result
