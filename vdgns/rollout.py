@@ -21,6 +21,7 @@ def rollout(
     encoding: Tensor,
     n_steps: int,
     escape: float = 0.5,
+    max_neighbours: int = 400,
 ) -> tuple[Tensor, Tensor]:
     """Roll ``n_steps`` frames forward from the (N, C + 1, 2) ``window`` of S states.
 
@@ -31,26 +32,39 @@ def rollout(
         encoding: (S, P) physical encoding of every state.
         n_steps: frames to predict.
         escape: a state whose particles leave the box by more than this (box units) or become
-            non-finite is diverged: it is frozen and its remaining frames are NaN.
+            non-finite is diverged.
+        max_neighbours: a state whose particles have more neighbours than this on average has
+            collapsed (its graph grows towards N^2 edges) and is diverged too.
 
     Returns:
-        positions (n_steps, N, 2) float32 of the predicted frames x_{t+1} .. x_{t+n}, and a (S,)
-        bool tensor of diverged states.
+        positions (n_steps, N, 2) of the predicted frames x_{t+1} .. x_{t+n} (NaN for the frames
+        of a state after it diverged; diverged states are no longer simulated), and a (S,) bool
+        tensor of diverged states.
     """
     stats = model.stats
     n_states = encoding.shape[0]
     diverged = torch.zeros(n_states, dtype=torch.bool, device=window.device)
-    out = torch.empty((n_steps, *window.shape[:1], 2), dtype=window.dtype, device=window.device)
+    out = torch.full(
+        (n_steps, window.shape[0], 2), float("nan"), dtype=window.dtype, device=window.device
+    )
     lo, hi = stats.bounds[:, 0] - escape, stats.bounds[:, 1] + escape
+    window = window.clone()  # advanced in place below; the caller keeps its own
+    alive = torch.arange(window.shape[0], device=window.device)  # nodes still simulated
     for step in range(n_steps):
-        graph = build_graph(window, batch, stats)
+        if alive.numel() == 0:
+            break
+        w, b = window[alive], batch[alive]
+        graph = build_graph(w, b, stats)
         acc = model.predict_acceleration(graph, encoding)
         pos, _ = semi_implicit_euler(graph.position, graph.velocity, acc)
         bad_node = ~torch.isfinite(pos).all(1) | (pos < lo).any(1) | (pos > hi).any(1)
-        bad = torch.zeros_like(diverged).index_fill_(0, batch[bad_node], True)
+        bad = torch.zeros_like(diverged).index_fill_(0, b[bad_node], True)
+        degree = torch.bincount(b[graph.edge_index[1]], minlength=n_states)
+        size = torch.bincount(b, minlength=n_states).clamp(min=1)
+        bad |= degree > max_neighbours * size
         diverged |= bad
-        frozen = diverged[batch]
-        pos = torch.where(frozen[:, None], window[:, -1], pos)
-        window = torch.cat([window[:, 1:], pos[:, None]], dim=1)
-        out[step] = torch.where(frozen[:, None], torch.full_like(pos, float("nan")), pos)
+        keep = ~diverged[b]
+        window[alive] = torch.cat([w[:, 1:], pos[:, None]], dim=1)
+        out[step, alive[keep]] = pos[keep]
+        alive = alive[keep]
     return out, diverged

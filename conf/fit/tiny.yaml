@@ -3,6 +3,7 @@ trainer:
   max_epochs: 2
   limit_train_batches: 40
   limit_val_batches: 10
+  limit_test_batches: 20        # the test loop; the callbacks below compute Table 1 on every 20th state
   log_every_n_steps: 5
   callbacks:   # replaces default.yaml's list: its first three entries are repeated verbatim
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
