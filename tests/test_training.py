@@ -211,6 +211,8 @@ def fit_args(tiny_data, tmp_path, *extra):
         "2",
         "--trainer.enable_progress_bar",
         "false",
+        "--evaluate",  # the evaluation callbacks are tested in test_callbacks.py
+        "false",
         *extra,
     ]
 
@@ -262,6 +264,7 @@ def test_fit_help_and_usage_errors(capsys):
         fit.main(["--model", "vdgnz"])
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss(tiny_data, tmp_path):
     """A few hundred steps on the tiny data set lower the training loss clearly."""
     L.seed_everything(0)
