@@ -1,8 +1,8 @@
 """``python -m vdgns.compare`` on two real tiny runs (VDGNS + baseline) in a real MLflow store.
 
-The helpers :func:`fit_run` and :func:`ensure_evaluation` are shared with the simulate and
-notebook tests: a run made by ``vdgns.fit`` keeps the evaluation JSON the evaluation callbacks
-logged; a run without it gets a small, known one in the same format.
+:func:`tiny_runs` - real ``vdgns.fit`` runs with the real evaluation callbacks, made once per
+test session - is shared with the simulate and notebook tests. A run without evaluation JSON
+gets a small, known one in the callbacks' format (:func:`ensure_evaluation`).
 """
 
 from __future__ import annotations
@@ -93,20 +93,38 @@ def read_one_step(uri: str, run_id: str) -> dict:
     return json.loads(Path(client.download_artifacts(run_id, compare.ONE_STEP)).read_text())
 
 
-@pytest.fixture(scope="module")
-def store(tiny_data, tmp_path_factory):
-    """An old baseline run (known JSON), then a VDGNS and a baseline run (real evaluation)."""
-    root = tmp_path_factory.mktemp("compare")
+def tiny_runs(tiny_data: Path, tmp_path_factory) -> dict:
+    """The session's MLflow store of tiny runs, made on first use (its index is on disk).
+
+    Experiment ``vdgns``: an old baseline run (no evaluation; known JSON with twice the MSE),
+    then a VDGNS and a baseline run evaluated by the real callbacks. Experiment ``bare``: a
+    baseline run without evaluation. Returns ``{"uri", "root", "vdgns", "baseline", "old",
+    "bare"}``.
+    """
+    root = tmp_path_factory.getbasetemp() / "tiny_runs"
+    index = root / "runs.json"
+    if index.exists():
+        return json.loads(index.read_text())
+    root.mkdir(exist_ok=True)
     uri = f"sqlite:///{root}/mlflow.db"
-    old = fit_run("baseline", tiny_data, root, evaluate=False)
-    vdgns = fit_run("vdgns", tiny_data, root)
-    baseline = fit_run("baseline", tiny_data, root)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)  # the experiments' artifact folders go to root/mlruns, not the repository
+        old = fit_run("baseline", tiny_data, root, evaluate=False)
+        vdgns = fit_run("vdgns", tiny_data, root)
+        baseline = fit_run("baseline", tiny_data, root)
+        bare = fit_run("baseline", tiny_data, root, "--mlflow.experiment", "bare", evaluate=False)
     ensure_evaluation(uri, old, "baseline", scale=2.0)
     ensure_evaluation(uri, vdgns, "vdgns")  # no-ops when the evaluation callbacks logged them
     ensure_evaluation(uri, baseline, "baseline")
-    bare = fit_run("baseline", tiny_data, root, "--mlflow.experiment", "bare", evaluate=False)
-    return {"uri": uri, "root": root, "vdgns": vdgns, "baseline": baseline, "old": old,
+    runs = {"uri": uri, "root": str(root), "vdgns": vdgns, "baseline": baseline, "old": old,
             "bare": bare}  # fmt: skip
+    index.write_text(json.dumps(runs))
+    return runs
+
+
+@pytest.fixture(scope="module")
+def store(tiny_data, tmp_path_factory) -> dict:
+    return tiny_runs(tiny_data, tmp_path_factory)
 
 
 def check_comparison(uri: str, run_id: str, vdgns: str, baseline: str) -> None:
@@ -204,3 +222,18 @@ def test_compare_errors(store, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith("error: there is no MLflow run 'nope'") and err.count("\n") == 1
+
+
+def test_compare_without_rollout_curves(store, capsys):
+    """A run whose rollout evaluation is missing still gets Table 1, without the figure."""
+    client = mlflow.MlflowClient(tracking_uri=store["uri"])
+    exp = client.create_experiment("partial", artifact_location=f"{store['root']}/partial")
+    run = client.create_run(exp, tags={"model": "baseline", "dataset_hash": "x"})
+    one = read_one_step(store["uri"], store["baseline"])
+    client.log_text(run.info.run_id, json.dumps(one), compare.ONE_STEP)
+    client.set_terminated(run.info.run_id)
+    cmp = compare.compare(store["uri"], vdgns_run=store["vdgns"], baseline_run=run.info.run_id)
+    assert f"has no {compare.ROLLOUT}" in capsys.readouterr().err
+    arts = {a.path for a in client.list_artifacts(cmp.run_id, "comparison")}
+    assert "comparison/table1.md" in arts and "comparison/rollout_error.png" not in arts
+    assert set(cmp.table) == {m for m in one if m != "model"}

@@ -13,7 +13,7 @@ import pytest
 from nbclient import NotebookClient
 
 from tests.conftest import REPO
-from tests.test_compare import ensure_evaluation, fit_run
+from tests.test_compare import tiny_runs
 from vdgns import compare
 from vdgns.plots import write_rollout_gif
 
@@ -35,19 +35,17 @@ def kernel(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def store(tiny_data, tmp_path_factory):
-    """A VDGNS and a baseline run with evaluation JSON and a rollout GIF, and a comparison run."""
-    root = tmp_path_factory.mktemp("notebooks")
-    uri = f"sqlite:///{root}/mlflow.db"
+def store(tiny_data, tmp_path_factory) -> str:
+    """The tiny runs (evaluated, with rollout GIFs) and a comparison run; the tracking URI."""
+    runs = tiny_runs(tiny_data, tmp_path_factory)
+    uri = runs["uri"]
     client = mlflow.MlflowClient(tracking_uri=uri)
     for model in ("vdgns", "baseline"):
-        run_id = fit_run(model, tiny_data, root)
-        ensure_evaluation(uri, run_id, model)
-        files = [a.path for a in client.list_artifacts(run_id, "evaluation")]
-        if not any(p.endswith(".gif") for p in files):
+        files = [a.path for a in client.list_artifacts(runs[model], "evaluation/rollouts")]
+        if not any(p.endswith(".gif") for p in files):  # the callbacks' config has no animation
             xy = np.random.default_rng(0).random((10, 30, 2))
-            gif = write_rollout_gif(xy, xy + 0.01, root / f"{model}.gif", stride=2)
-            client.log_artifact(run_id, str(gif), "evaluation/rollouts")
+            gif = write_rollout_gif(xy, xy + 0.01, Path(runs["root"]) / f"{model}.gif", stride=2)
+            client.log_artifact(runs[model], str(gif), "evaluation/rollouts")
     compare.main(["--tracking-uri", uri])
     return uri
 

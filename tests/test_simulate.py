@@ -12,7 +12,7 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.test_compare import fit_run
+from tests.test_compare import tiny_runs
 from vdgns import simulate
 from vdgns.simulate import SimulationError, to_model_video
 
@@ -20,14 +20,8 @@ STEPS = 10  # 0.1 s: enough to see the rollout move, cheap on a CPU
 
 
 @pytest.fixture(scope="module")
-def runs(tiny_data, tmp_path_factory):
-    root = tmp_path_factory.mktemp("simulate")
-    return {
-        "uri": f"sqlite:///{root}/mlflow.db",
-        "vdgns": fit_run("vdgns", tiny_data, root, evaluate=False),
-        "baseline": fit_run("baseline", tiny_data, root, evaluate=False),
-        "data": tiny_data,
-    }
+def runs(tiny_data, tmp_path_factory) -> dict:
+    return {**tiny_runs(tiny_data, tmp_path_factory), "data": tiny_data}
 
 
 def sim_args(runs, model: str, *extra) -> list[str]:
@@ -176,7 +170,8 @@ def test_video_files(tmp_path):
                 simulate.read_video_file(tmp_path / "v.mp4")
 
 
-def test_command_line_errors(runs, tmp_path, capsys):
+def test_command_line_errors(runs, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # nothing is written, but never into the repository
     np.save(tmp_path / "flat.npy", np.zeros(10, dtype=np.uint8))
     cases = [
         (["--run-id", "nope", "--tracking-uri", runs["uri"], "--test-video", "0",

@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,13 +102,18 @@ def find_run(uri: str, experiment: str, model: str, run_id: str | None = None):
     return run
 
 
-def _read_json(client, run_id: str, path: str, dst: str) -> dict:
-    """Download and parse the JSON artifact ``path`` of a run; MissingEvaluation if absent."""
-    parent = path.rsplit("/", 1)[0]
+def _read_json(client, run_id: str, path: str, dst: str, required: bool = True) -> dict | None:
+    """The JSON artifact ``path`` of a run; if absent MissingEvaluation (or None if not required)."""
+    parent, name = path.rsplit("/", 1)
     names = {a.path for a in client.list_artifacts(run_id, parent)}
     if path not in names:
+        if not required:
+            return None
+        errors = {a.path for a in client.list_artifacts(run_id, f"{parent}/errors")}
+        failed = f"{parent}/errors/{name.removesuffix('.json')}.txt"
+        why = f" (its evaluation failed: see {failed})" if failed in errors else ""
         raise MissingEvaluation(
-            f"run {run_id} has no {path}: evaluate it first with "
+            f"run {run_id} has no {path}{why}: evaluate it with "
             f"`python -m vdgns.evaluate --run-id {run_id}`"
         )
     local = client.download_artifacts(run_id, path, dst)
@@ -121,14 +127,17 @@ def _read_json(client, run_id: str, path: str, dst: str) -> dict:
 
 
 def load_evaluation(uri: str, run) -> Evaluation:
-    """Read ``evaluation/one_step.json`` and ``evaluation/rollout.json`` of an MLflow run."""
+    """Read ``evaluation/one_step.json`` (required) and ``evaluation/rollout.json`` of a run."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     run_id = run.info.run_id
     with tempfile.TemporaryDirectory() as tmp:
         one = _read_json(client, run_id, ONE_STEP, tmp)
-        roll = _read_json(client, run_id, ROLLOUT, tmp)
+        roll = _read_json(client, run_id, ROLLOUT, tmp, required=False)
+    if roll is None:
+        print(f"note: run {run_id} has no {ROLLOUT}: no rollout curves for it", file=sys.stderr)
+        roll = {}
     model = str(one.get("model") or run.data.tags.get("model", "?"))
     one_step = {m: v for m, v in one.items() if isinstance(v, dict)}
     for m, row in one_step.items():
@@ -177,37 +186,48 @@ def table_to_csv(table: dict[str, dict[str, float]]) -> str:
     return buf.getvalue()
 
 
-def common_time(a: Evaluation, b: Evaluation) -> np.ndarray | None:
-    """The rollout time axis the two runs share (the shorter one when one is a prefix)."""
-    if a.time is None or b.time is None or not a.rollout or not b.rollout:
+def common_time(evaluations: Sequence[Evaluation]) -> np.ndarray | None:
+    """The rollout time axis the runs share (the shortest one, when the others extend it)."""
+    if not evaluations or any(e.time is None or not e.rollout for e in evaluations):
         return None
-    n = min(len(a.time), len(b.time))
-    if not np.allclose(a.time[:n], b.time[:n]):
-        raise MissingEvaluation(
-            f"the rollouts of runs {a.run_id} and {b.run_id} have different time axes "
-            f"({a.time[0]:.2f}..{a.time[-1]:.2f} s vs {b.time[0]:.2f}..{b.time[-1]:.2f} s): "
-            f"evaluate both with the same settings (`python -m vdgns.evaluate --run-id ID`)"
-        )
-    return a.time[:n]
+    n = min(len(e.time) for e in evaluations)
+    first = evaluations[0]
+    for e in evaluations[1:]:
+        if not np.allclose(first.time[:n], e.time[:n]):
+            raise MissingEvaluation(
+                f"the rollouts of runs {first.run_id} and {e.run_id} have different time axes "
+                f"({first.time[0]:.2f}..{first.time[-1]:.2f} s vs {e.time[0]:.2f}..{e.time[-1]:.2f}"
+                f" s): evaluate both with the same settings (`python -m vdgns.evaluate --run-id ID`)"
+            )
+    return first.time[:n]
 
 
-def _cut(summary: dict[str, dict[str, Any]], n: int) -> dict[str, dict[str, Any]]:
-    return {
-        m: {k: (v[:n] if isinstance(v, np.ndarray) else v) for k, v in s.items()}
-        for m, s in summary.items()
+def rollout_panel(evaluations: Sequence[Evaluation]) -> dict[str, Any] | None:
+    """Arguments of :func:`vdgns.plots.plot_rollout_error` for several runs, or None.
+
+    ``{"summaries": {label: summary}, "time": (T,)}`` on the runs' common time axis, labelled
+    "VDGNS" / "Baseline"; None when a run has no rollout curves.
+    """
+    time = common_time(evaluations)
+    if time is None:
+        return None
+    n = len(time)
+    summaries = {
+        LABELS.get(e.model, e.model): {
+            m: {k: (v[:n] if isinstance(v, np.ndarray) else v) for k, v in s.items()}
+            for m, s in e.rollout.items()
+        }
+        for e in evaluations
     }
+    return {"summaries": summaries, "time": time}
 
 
 def rollout_figure(a: Evaluation, b: Evaluation, band: str = "std"):
     """Both models' rollout error curves on one figure (paper Figure 1, top middle), or None."""
     from vdgns.plots import plot_rollout_error
 
-    time = common_time(a, b)
-    if time is None:
-        return None
-    n = len(time)
-    summaries = {LABELS["vdgns"]: _cut(a.rollout, n), LABELS["baseline"]: _cut(b.rollout, n)}
-    return plot_rollout_error(summaries, time, band=band)
+    panel = rollout_panel([a, b])
+    return None if panel is None else plot_rollout_error(**panel, band=band)
 
 
 def build_comparison(a: Evaluation, b: Evaluation, hashes: tuple[str, str]) -> Comparison:

@@ -452,7 +452,7 @@ def write_trajectory(path: str | Path, sim: Simulation) -> Path:
     arrays = {
         "positions": sim.positions,
         "time": sim.time,
-        "initial_window": sim.initial_window.transpose(1, 0, 2),
+        "initial_window": sim.initial_window,
         "encoding": sim.encoding,
     }
     if sim.video is not None:
@@ -566,6 +566,48 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def choose_video(
+    args: argparse.Namespace, trained: TrainedRun, state_material: str | None
+) -> tuple[np.ndarray | None, str, list[str], str | None]:
+    """The encoder's input: (video (F, 64, 64, 3) or None, its source, notes, material label).
+
+    VDGNS needs ``--video`` or ``--test-video``; the baseline needs a material (``--material``,
+    else the test state's or test video's) and ignores any video.
+    """
+    if trained.model_name == "baseline":
+        material = args.material or state_material
+        if args.test_video is not None and material is None:
+            material = read_test_video(trained, args.test_video, args.data_root)[2]
+        if material is None:
+            raise SimulationError(
+                f"run {args.run_id} is a baseline run: it takes no video, only the material "
+                f"class: add --material {{{','.join(MATERIALS)}}} (or simulate with a VDGNS run)"
+            )
+        notes = []
+        if args.video is not None or args.test_video is not None:
+            notes.append(f"note: a baseline run ignores the video; P = one-hot of {material}")
+        return None, f"one-hot {material}", notes, material
+    if args.video is None and args.test_video is None:
+        raise SimulationError(
+            "a VDGNS run infers the material from a video: add --video FILE or --test-video K"
+        )
+    video_material = None
+    if args.video is not None:
+        raw, read_notes = read_video_file(args.video)
+        source = str(args.video)
+    else:
+        raw, source, video_material = read_test_video(trained, args.test_video, args.data_root)
+        read_notes = []
+    video, conversions = to_model_video(raw, name=source)
+    notes = [f"converted: {c}" for c in conversions] + [f"note: {n}" for n in read_notes]
+    trained_frames = trained.video_frames() or trained.metadata.get("video", {}).get("n_frames")
+    if trained_frames and len(video) != int(trained_frames):
+        notes.append(
+            f"note: {len(video)} frames; the model was trained on {trained_frames}-frame videos"
+        )
+    return video, source, notes, args.material or video_material or state_material
+
+
 def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     """Everything but the writing: load, read the video, build the state, encode, roll out."""
     from vdgns.metrics import wasserstein_curve
@@ -578,7 +620,6 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     tracking.check_reachable(uri)
     trained = load_trained_run(uri, args.run_id, args.device)
     n_steps = max(1, round(args.seconds / trained.dt))
-    baseline = trained.model_name == "baseline"
 
     if args.test_state is not None:
         window, truth, state_source, state_material = read_test_state(
@@ -587,40 +628,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     else:
         truth, state_material = None, None
 
-    video, notes, video_material = None, [], None
-    if baseline:
-        material = args.material or state_material
-        if args.test_video is not None and material is None:
-            material = read_test_video(trained, args.test_video, args.data_root)[2]
-        if material is None:
-            raise SimulationError(
-                f"run {args.run_id} is a baseline run: it takes no video, only the material "
-                f"class: add --material {{{','.join(MATERIALS)}}} (or simulate with a VDGNS run)"
-            )
-        if args.video is not None or args.test_video is not None:
-            print("note: a baseline run ignores the video; P = one-hot of", material)
-        video_source = f"one-hot {material}"
-    else:
-        if args.video is None and args.test_video is None:
-            raise SimulationError(
-                "a VDGNS run infers the material from a video: add --video FILE or --test-video K"
-            )
-        if args.video is not None:
-            raw, notes = read_video_file(args.video)
-            video_source = str(args.video)
-        else:
-            raw, video_source, video_material = read_test_video(
-                trained, args.test_video, args.data_root
-            )
-        video, conversions = to_model_video(raw, name=video_source)
-        notes += conversions
-        trained_frames = trained.video_frames() or trained.metadata.get("video", {}).get("n_frames")
-        if trained_frames and len(video) != int(trained_frames):
-            notes.append(
-                f"{len(video)} frames; the model was trained on {trained_frames}-frame videos"
-            )
-        material = args.material or video_material or state_material
-
+    video, video_source, notes, material = choose_video(args, trained, state_material)
     if args.disc is not None:
         cx, cy, r = args.disc
         window = disc_state(trained, (cx, cy), r, material or "water", args.seed)
@@ -634,7 +642,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     return Simulation(
         positions=positions,
         time=trained.dt * np.arange(1, n_steps + 1),
-        initial_window=window,
+        initial_window=window.transpose(1, 0, 2),
         encoding=encoding,
         video=video,
         video_source=video_source,
@@ -660,7 +668,7 @@ def main(argv: list[str] | None = None) -> Simulation:
         + (f" ({len(sim.video)} frames)" if sim.video is not None else "")
     )
     for note in sim.video_notes:
-        print(f"  converted: {note}" if "->" in note else f"  note: {note}")
+        print(f"  {note}")
     print(f"encoding: P = {np.array2string(sim.encoding, precision=3)}")
     print(f"state:    {sim.state_source}, {n} particles")
     t = len(sim.positions)
