@@ -74,7 +74,8 @@ def get_run(uri: str, run_id: str):
     except MlflowException:
         raise TrackingError(
             f"there is no MLflow run {run_id!r} in {uri}: list runs with `mlflow ui "
-            f"--backend-store-uri {uri}` (or check --mlflow.tracking_uri / MLFLOW_TRACKING_URI)"
+            f"--backend-store-uri {uri}` (or check the tracking URI: MLFLOW_TRACKING_URI, "
+            f"--mlflow.tracking_uri for fit, --tracking-uri for evaluate/compare/simulate)"
         ) from None
 
 
