@@ -397,7 +397,8 @@ def format_report(res: dict) -> str:
         f"{'met' if e['meets_target'] else 'NOT met'})",
         f"   trajectories per minute   {e['traj_per_min']:8.0f}",
         f"   particle-substeps / s     {e['particle_substeps_per_s'] / 1e6:8.2f} M (wall, all jobs)"
-        f";  {e['particle_substeps_per_s_per_job_in_solver'] / 1e6:.2f} M per job inside the solver",
+        f";  {e['particle_substeps_per_s_per_job_in_solver'] / 1e6:.2f} M per job inside the "
+        "solver",
         "   wall time by phase:",
     ]
     for k, v in e["wall_phases_s"].items():
@@ -408,9 +409,12 @@ def format_report(res: dict) -> str:
     )
     w = e["worker_seconds"]
     lines.append(f"   inside the pool, worker-seconds summed over {e['jobs']} jobs:")
-    for k in ("simulate", "render", "write", "other", "taichi_init"):
+    for k in ("simulate", "render", "write", "other"):
         share = 100 * w[k] / max(w["chunks_total"], 1e-9)
         lines.append(f"     {k:<52} {w[k]:7.2f} s  {share:5.1f} % of chunk time")
+    lines.append(
+        f"     {'(outside the chunks) worker start, ti.init':<52} {w['taichi_init']:7.2f} s"
+    )
     lines += [
         "",
         f"2. one trajectory per launch vs batched ({p['subset']} of {p['all_trajectories']} "
@@ -422,7 +426,8 @@ def format_report(res: dict) -> str:
         f"{p['subset_batched_s']:7.2f} s  ({p['batched_particle_substeps_per_s'] / 1e6:.2f} M "
         f"particle-substeps/s)  -> batching x{p['batched_speedup']:.2f}",
         f"   model: {p['launch_overhead_s'] * 1e3:.1f} ms per launch (a 1-particle disc) + "
-        f"{p['seconds_per_particle'] * 1e3:.3f} ms per particle (whole trajectory, from the subset)",
+        f"{p['seconds_per_particle'] * 1e3:.3f} ms per particle (whole trajectory, from the "
+        "subset)",
         f"   EXTRAPOLATED one-per-launch solver time of all {p['all_trajectories']} trajectories: "
         f"{p['extrapolated_one_per_launch_serial_s']:.1f} s serial, "
         f"{p['extrapolated_one_per_launch_with_jobs_s']:.1f} s over {p['jobs']} jobs "

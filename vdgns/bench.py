@@ -54,7 +54,7 @@ class BenchError(RuntimeError):
 
 
 def median_rounds(fn: Callable[[], None], rounds: int, per_round: int = 1) -> tuple[float, list]:
-    """Median over ``rounds`` of the mean seconds per call of ``fn`` (called ``per_round`` times)."""
+    """Median over ``rounds`` of the mean seconds per call of ``fn`` (``per_round`` calls each)."""
     times = []
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -94,6 +94,24 @@ def group_rate(shapes: Sequence[tuple[int, int, int]], rounds: int) -> dict:
     parts = [mm_rate(*s, rounds=rounds) for s in shapes]
     flops = sum(2 * p["shape"][0] * p["shape"][1] * p["shape"][2] for p in parts)
     return {"parts": parts, "gflops": flops / sum(p["seconds"] for p in parts) / 1e9}
+
+
+def elementwise_pass(rows: int, cols: int = 48, rounds: int = 7) -> dict:
+    """Seconds of one elementwise pass over a (rows, cols) float32 tensor (c = a + b, tanh).
+
+    The edge latents of the GNS are (E, 48): this is the memory-bound cost of every add,
+    activation, copy or bias gradient over them, which the FLOP floor does not count.
+    """
+    a, b, c = torch.randn(rows, cols), torch.randn(rows, cols), torch.empty(rows, cols)
+    add, _ = median_rounds(lambda: torch.add(a, b, out=c), rounds, 5)
+    tanh, _ = median_rounds(lambda: torch.tanh(a, out=c), rounds, 5)
+    return {
+        "rows": rows,
+        "cols": cols,
+        "add_s": add,
+        "add_gb_per_s": 3 * 4 * rows * cols / add / 1e9,
+        "tanh_s": tanh,
+    }
 
 
 # --------------------------------------------------------------------------- data
@@ -225,47 +243,95 @@ def compute_step(model, opt, batch) -> None:
     opt.step()
 
 
-def step_parts(model, opt, batches: list, detach_encoding: bool = False) -> dict:
-    """Median seconds of the encoding, the GNS forward + loss, backward and Adam step."""
-    parts: dict[str, list[float]] = {"encoding": [], "gns_forward": [], "backward": [], "adam": []}
+def _timed_parts(model, opt, b, detach_encoding: bool) -> tuple[float, float, float, float]:
+    """Seconds of the encoding, the GNS forward + loss, backward and Adam step of one batch."""
+    t0 = time.perf_counter()
+    enc = model.physical_encoding(b)
+    if detach_encoding:
+        enc = enc.detach()
+    t1 = time.perf_counter()
+    pred = model.predict_normalized(b.graph, enc)
+    loss = F.mse_loss(pred, model.stats.normalise_acc(b.graph.target))
+    t2 = time.perf_counter()
+    opt.zero_grad()
+    loss.backward()
+    t3 = time.perf_counter()
+    opt.step()
+    return t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3
+
+
+def step_parts(model, opt, batches: list, split_video: bool = False) -> dict:
+    """Median seconds of the encoding, the GNS forward + loss, backward and Adam step.
+
+    With ``split_video`` every batch is also run with the encoding detached (the backward of
+    the GNS alone), interleaved with the full step so that both see the same machine load;
+    the video encoder's backward is the difference of the two medians.
+    """
+    keys = ("encoding", "gns_forward", "backward", "adam")
+    times: dict[str, list[float]] = {k: [] for k in keys}
+    gns_backward: list[float] = []
     for b in batches:
-        t0 = time.perf_counter()
-        enc = model.physical_encoding(b)
-        if detach_encoding:
-            enc = enc.detach()
-        t1 = time.perf_counter()
-        pred = model.predict_normalized(b.graph, enc)
-        loss = F.mse_loss(pred, model.stats.normalise_acc(b.graph.target))
-        t2 = time.perf_counter()
-        opt.zero_grad()
-        loss.backward()
-        t3 = time.perf_counter()
-        opt.step()
-        t4 = time.perf_counter()
-        for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-            parts[k].append(v)
-    return {k: float(np.median(v)) for k, v in parts.items()}
+        for k, v in zip(keys, _timed_parts(model, opt, b, False)):
+            times[k].append(v)
+        if split_video:
+            gns_backward.append(_timed_parts(model, opt, b, True)[2])
+    out = {k: float(np.median(v)) for k, v in times.items()}
+    if split_video:
+        out["gns_backward_only"] = float(np.median(gns_backward))
+    return out
 
 
+#: Op kinds of the profile: aten op names (without ``aten::``) or, ending in ``*``, prefixes.
 CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("LSTM kernels", ("lstm", "rnn")),
-    ("matmul (mm, addmm, bmm)", ("aten::mm", "aten::addmm", "aten::bmm", "aten::_mkl")),
+    ("matmul (mm, addmm, bmm)", ("mm", "addmm", "bmm", "matmul", "_mkl*", "mkldnn_linear*")),
+    ("LSTM kernels", ("lstm*", "mkldnn_rnn*", "_thnn_fused_lstm*")),
     (
-        "scatter/gather (message passing)",
-        ("scatter", "gather", "index_select", "index_add", "aten::index", "segment"),
+        "gather/scatter (message passing)",
+        (
+            "index",
+            "index_select",
+            "_index_put_impl_",
+            "index_put_",
+            "index_add_",
+            "scatter*",
+            "gather",
+            "segment_reduce",
+            "_segment_reduce_backward",
+        ),
     ),
-    ("cat / copy / fill (memory)", ("cat", "copy", "fill", "zero", "clone", "contiguous", "to")),
-    ("reductions (sum, loss)", ("sum", "mean", "mse", "norm")),
+    (
+        "cat / copy / fill / alloc (memory)",
+        (
+            "cat",
+            "copy_",
+            "_to_copy",
+            "to",
+            "fill_",
+            "zero_",
+            "zeros",
+            "zeros_like",
+            "empty",
+            "empty_strided",
+            "empty_like",
+            "clone",
+            "contiguous",
+            "stack",
+            "new_zeros",
+            "resize_",
+        ),
+    ),
+    ("reductions (sum, loss)", ("sum", "mean", "mse_loss*", "norm", "linalg_vector_norm")),
 )
 
 
 def categorise(name: str) -> str:
-    """The op kind of a profiler event name (elementwise when nothing else matches)."""
-    low = name.lower()
-    for cat, keys in CATEGORIES:
-        if any(k in low for k in keys):
-            return cat
-    return "elementwise (tanh, add, mul, ...)"
+    """The op kind of an aten op name (elementwise when nothing else matches)."""
+    op = name.removeprefix("aten::")
+    for cat, names in CATEGORIES:
+        for n in names:
+            if op == n or (n.endswith("*") and op.startswith(n[:-1])):
+                return cat
+    return "elementwise (tanh, add, mul, div, ...)"
 
 
 def profile_step(model, opt, batches: list) -> dict:
@@ -286,7 +352,7 @@ def profile_step(model, opt, batches: list) -> dict:
     cats: dict[str, float] = {}
     n_ops = 0
     for ev in prof.key_averages():
-        if not ev.key.startswith("aten::") and "lstm" not in ev.key.lower():
+        if not ev.key.startswith("aten::"):
             continue  # autograd/record_function wrappers: their time is inside the aten ops
         cat = categorise(ev.key)
         cats[cat] = cats.get(cat, 0.0) + ev.self_cpu_time_total / 1e6 / len(batches)
@@ -359,11 +425,9 @@ def bench_training(dm, raws: list[dict], rates: dict, args) -> dict:
             "floor_s": floor,
             "ratio_to_floor": step / floor["total"],
             "meets_target": step / floor["total"] <= FLOOR_TARGET,
-            "parts_s": step_parts(model, opt, batches),
+            "parts_s": step_parts(model, opt, batches, split_video=name == "vdgns"),
             "profile": profile_step(model, opt, batches[: args.profile_steps]),
         }
-        if name == "vdgns":  # the backward of the GNS alone, to split the backward
-            res["parts_gns_only_s"] = step_parts(model, opt, batches, detach_encoding=True)
         mm_flops = flops["gns_train"] + flops.get("video_train", 0)
         mm_time = sum(
             v for k, v in res["profile"]["seconds"].items() if k.startswith(("mat", "LS"))
@@ -528,7 +592,8 @@ def format_report(res: dict) -> str:
     lines = [
         f"vdgns benchmark on {res['root']} (torch {res['torch']}, {res['threads']} threads)",
         f"machine: {m['cpu']}, {m['cores']} cores; load average before {m['loadavg']}, "
-        f"after {res['loadavg_after']}",
+        f"after {res['loadavg_after']}; 1-min load at the start of each section: "
+        + ", ".join(f"{k} {v[0] if v else '?'}" for k, v in res["loadavg_by_section"].items()),
         "",
         f"data loading (DataLoader, num_workers=0): {d['loader_ms_per_batch']:.1f} ms per batch of "
         f"{t['batch_size']} (HDF5 window {d['hdf5_window_ms_per_state']:.2f} ms + video "
@@ -546,8 +611,14 @@ def format_report(res: dict) -> str:
         "",
         f"(b) training, batch {t['batch_size']}, {t['nodes']:.0f} nodes and {t['edges']:.0f} "
         f"edges per batch, {t['video_frames']}-frame videos",
-        f"    torch.mm rate: GNS-shaped {res['rates']['gns']['gflops']:.1f} GFLOP/s, "
-        f"video-shaped {res['rates']['video']['gflops']:.1f} GFLOP/s (fwd + backward shapes)",
+        f"    torch.mm rate (forward + backward shapes): GNS (E x 48 @ 48 x 48) "
+        f"{res['rates']['gns']['gflops']:.1f} GFLOP/s [E x 144 @ 144 x 48: "
+        f"{res['rates']['gns_concatenated_144']['gflops']:.1f}], video (B*80 x 12288 @ 12288 x "
+        f"256) {res['rates']['video']['gflops']:.1f} GFLOP/s",
+        f"    one elementwise pass over the (E, 48) edge latents: add "
+        f"{1e3 * res['rates']['edge_elementwise_pass']['add_s']:.2f} ms "
+        f"({res['rates']['edge_elementwise_pass']['add_gb_per_s']:.0f} GB/s), tanh "
+        f"{1e3 * res['rates']['edge_elementwise_pass']['tanh_s']:.2f} ms",
         f"    {'':<34}{'VDGNS':>12}{'baseline':>12}",
     ]
     v, b = t["vdgns"], t["baseline"]
@@ -567,28 +638,55 @@ def format_report(res: dict) -> str:
     row("  matmul rate inside the step", lambda x: f"{x['in_situ_matmul_gflops']:.1f} GF/s")
     for k in ("encoding", "gns_forward", "backward", "adam"):
         row(f"  part: {k}", lambda x, k=k: f"{1e3 * x['parts_s'][k]:.1f} ms")
-    if "parts_gns_only_s" in v:
-        gns_bwd = v["parts_gns_only_s"]["backward"]
+    if "gns_backward_only" in v["parts_s"]:
+        gns_bwd = v["parts_s"]["gns_backward_only"]
         lines.append(
             f"    VDGNS backward split: GNS {1e3 * gns_bwd:.1f} ms, video encoder "
             f"{1e3 * (v['parts_s']['backward'] - gns_bwd):.1f} ms (by difference)"
         )
-    lines.append("    forward + backward by op kind (profiler self time per step):")
+    lines.append("    forward + backward by op kind (torch.profiler self time, % of its wall):")
+    row("  profiled fwd+bwd wall", lambda x: f"{1e3 * x['profile']['profiled_wall_s']:.1f} ms")
     cats = list(dict.fromkeys([*v["profile"]["seconds"], *b["profile"]["seconds"]]))
+
+    def share(x: dict, c: str) -> str:
+        p = x["profile"]
+        return f"{100 * p['seconds'].get(c, 0.0) / p['profiled_wall_s']:.0f} %"
+
     for c in cats:
-        row(f"  {c[:32]}", lambda x, c=c: f"{1e3 * x['profile']['seconds'].get(c, 0.0):.1f} ms")
-    row("  ops per step", lambda x: f"{x['profile']['ops_per_step']:.0f}")
+        row(f"  {c[:32]}", lambda x, c=c: share(x, c))
+    row("  aten ops per step", lambda x: f"{x['profile']['ops_per_step']:.0f}")
+    pass_s = res["rates"]["edge_elementwise_pass"]["add_s"]
+
+    def passes(x: dict) -> str:
+        p = x["profile"]["seconds"]
+        other = sum(v for k, v in p.items() if not k.startswith(("mat", "LSTM", "outside")))
+        return f"{other / pass_s:.0f}"
+
+    row("  non-matmul ops, in (E,48) adds", passes)
     if "lightning" in v:
         row("Lightning fit: steps/s", lambda x: f"{x['lightning']['steps_per_s']:.2f}")
         row("  samples/s", lambda x: f"{x['lightning']['samples_per_s']:.1f}")
         row("  ms per step", lambda x: f"{1e3 * x['lightning']['seconds_per_step']:.0f} ms")
+        load = d["loader_ms_per_batch"] / 1e3
+        graph = g["total_train_noise_ms_per_state"] * t["batch_size"] / 1e3
+
+        def rest(x: dict) -> str:
+            other = x["lightning"]["seconds_per_step"] - load - graph - x["compute_step_s"]
+            return f"{1e3 * other:.0f} ms"
+
+        lines.append(
+            f"    = loading {1e3 * load:.0f} ms + graphs {1e3 * graph:.0f} ms + compute step "
+            "+ rest:"
+        )
+        row("  rest (Lightning, logging, noise)", rest)
     mp = r["mpm"]
     lines += [
         "",
         "(c) rollout from t = 1 s (model after the benchmark's few training steps)",
         f"    one trajectory ({r['single_particles']} particles): {r['single_steps']} steps in "
         f"{r['single_s']:.2f} s = {r['single_steps_per_s']:.1f} steps/s",
-        f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} particles): "
+        f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} "
+        "particles): "
         f"{r['batched_steps_per_s']:.2f} steps/s = {r['batched_state_steps_per_s']:.1f} "
         f"trajectory-steps/s over {r['batched_steps']} steps; 300 steps EXTRAPOLATED: "
         f"{r['batched_300_steps_s_extrapolated']:.0f} s",
@@ -660,17 +758,22 @@ def run(args: argparse.Namespace) -> dict:
     dm.setup("fit")
     print(f"reading {args.batches} training batches ...", flush=True)
     raws, data = real_batches(dm, args.batches)
+    loads = {"start": load_average()}
     print("(a) graphs ...", flush=True)
     graphs = bench_graphs(dm, raws, args.rounds + 2)
     e = int(round(graphs["edges_per_state"] * 8))
     frames = 8 * int(raws[0]["video"].shape[1])
     rounds = 5 if args.quick else 9
-    rates = {
-        "gns": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
+    rates = {  # the shapes of the biggest layers as the models compute them, forward + backward
+        "gns": group_rate([(e, 48, 48), (e, 48, 48), (48, e, 48)], rounds),
+        "gns_concatenated_144": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
         "video": group_rate([(frames, 12288, 256), (12288, frames, 256)], rounds),
+        "edge_elementwise_pass": elementwise_pass(e, 48, rounds),
     }
+    loads["training"] = load_average()
     print("(b) training ...", flush=True)
     training = bench_training(dm, raws, rates, args)
+    loads["rollouts"] = load_average()
     print("(c) rollouts ...", flush=True)
     torch.manual_seed(0)
     model = VDGNS()
@@ -688,6 +791,7 @@ def run(args: argparse.Namespace) -> dict:
         "quick": args.quick,
         "machine": machine,
         "loadavg_after": load_average(),
+        "loadavg_by_section": loads,
         "data": data,
         "graphs": graphs,
         "rates": rates,
