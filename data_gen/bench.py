@@ -155,11 +155,11 @@ def _original(name: str) -> Callable:
     return _ORIGINAL.get(name) or getattr(gen, name)
 
 
-def _timed_worker_init() -> None:
+def _timed_worker_init(arch: str = "cpu") -> None:
     """Pool initializer: the generator's own (Taichi init), timed and recorded."""
     t0 = time.perf_counter()
     start = time.time()
-    _original("_worker_init")()
+    _original("_worker_init")(arch)
     _patch_worker()
     info = {"pid": os.getpid(), "start": start, "init": time.perf_counter() - t0}
     _write_timing(f"init-{os.getpid()}", info)

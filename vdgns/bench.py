@@ -538,7 +538,7 @@ def bench_rollouts(dm, model, args) -> dict:
 # --------------------------------------------------------------------------- (d) evaluation
 
 
-def bench_evaluation(dm, model, run_it: bool) -> dict:
+def bench_evaluation(dm, model, run_it: bool, preset: str = "paper") -> dict:
     """(d) The full evaluation of a paper run: ``default_callbacks("paper")`` at ``on_test_end``.
 
     Runs ``Trainer.test`` (one test batch: the callbacks evaluate on the whole data sets
@@ -560,7 +560,7 @@ def bench_evaluation(dm, model, run_it: bool) -> dict:
         }
     import lightning as L
 
-    cbs = list(factory("paper"))
+    cbs = list(factory(preset))
     trainer = L.Trainer(
         accelerator="cpu",
         devices=1,
@@ -576,7 +576,14 @@ def bench_evaluation(dm, model, run_it: bool) -> dict:
     total = time.perf_counter() - t0
     parts = {type(cb).__name__: float(getattr(cb, "seconds", float("nan"))) for cb in cbs}
     failed = [type(cb).__name__ for cb in cbs if getattr(cb, "result", None) is None]
-    return {"available": True, "ran": True, "seconds": total, "parts_s": parts, "failed": failed}
+    return {
+        "available": True,
+        "ran": True,
+        "callbacks_preset": preset,
+        "seconds": total,
+        "parts_s": parts,
+        "failed": failed,
+    }
 
 
 # --------------------------------------------------------------------------- report
@@ -701,7 +708,10 @@ def format_report(res: dict) -> str:
     e = res["evaluation"]
     lines += ["", "(d) FULL EVALUATION OF A PAPER RUN (vdgns.callbacks.default_callbacks):"]
     if e.get("ran"):
-        lines.append(f"    {e['seconds']:.0f} s in all (Trainer.test, model after a few steps)")
+        lines.append(
+            f"    {e['seconds']:.0f} s in all (Trainer.test, callbacks of preset "
+            f"{e['callbacks_preset']!r}, model after a few training steps)"
+        )
         for k, v in e["parts_s"].items():
             lines.append(f"      {k:<20} {v:8.1f} s")
         if e["failed"]:
@@ -726,6 +736,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batched-steps", type=int, help="steps of the batched rollout (default 10)")
     p.add_argument(
         "--evaluation", action="store_true", help="also time the full evaluation (d): long"
+    )
+    p.add_argument(
+        "--evaluation-preset",
+        default="paper",
+        help="callback sizes of (d): paper (default) or tiny (a smoke test)",
     )
     p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
@@ -783,7 +798,7 @@ def run(args: argparse.Namespace) -> dict:
         compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
     rollout = bench_rollouts(dm, model, args)
     print("(d) evaluation ...", flush=True)
-    evaluation = bench_evaluation(dm, model, args.evaluation)
+    evaluation = bench_evaluation(dm, model, args.evaluation, args.evaluation_preset)
     return {
         "root": str(root),
         "torch": torch.__version__,
