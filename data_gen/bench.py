@@ -155,11 +155,11 @@ def _original(name: str) -> Callable:
     return _ORIGINAL.get(name) or getattr(gen, name)
 
 
-def _timed_worker_init(arch: str = "cpu") -> None:
-    """Pool initializer: the generator's own (Taichi init), timed and recorded."""
+def _timed_worker_init(*args, **kwargs) -> None:
+    """Pool initializer: the generator's own (Taichi init, with its arguments), timed."""
     t0 = time.perf_counter()
     start = time.time()
-    _original("_worker_init")(arch)
+    _original("_worker_init")(*args, **kwargs)
     _patch_worker()
     info = {"pid": os.getpid(), "start": start, "init": time.perf_counter() - t0}
     _write_timing(f"init-{os.getpid()}", info)
@@ -329,7 +329,7 @@ def per_launch(cfg: dict, subset: int, repeats: int = 1) -> dict:
     idx = subset_indices(len(discs), subset)
     chosen = [discs[i] for i in idx]
     n_frames = int(cfg["n_frames"])
-    mpm.init_taichi("cpu")
+    mpm.init_taichi(cfg.get("arch", "cpu"))
     t0 = time.perf_counter()
     mpm.simulate(chosen[:1], 2, solver)  # first launch: compiles the kernel
     compile_s = time.perf_counter() - t0
@@ -351,11 +351,11 @@ def per_launch(cfg: dict, subset: int, repeats: int = 1) -> dict:
     # Fixed cost of a launch (399 kernel calls, grid clears, checks): a one-particle disc.
     dot = mpm.Disc("water", 45.0, np.array([0.5, 0.5]), 0.01, np.array([[0.5, 0.5]], np.float32))
     overhead = []
-    for _ in range(3):
+    for _ in range(5):
         t0 = time.perf_counter()
         mpm.simulate([dot], n_frames, solver)
         overhead.append(time.perf_counter() - t0)
-    a = float(np.median(overhead))
+    a = float(np.min(overhead))  # the least disturbed by other processes
     b = max(float(single.sum()) - a * len(idx), 0.0) / float(n_sub.sum())
     predicted_serial = float(a * len(counts) + b * counts.sum())
     jobs = int(cfg["jobs"])
