@@ -74,6 +74,55 @@ def load_average() -> list[float]:
         return []
 
 
+class CpuShare:
+    """How much CPU other processes took while a block ran (``with CpuShare() as c: ...``).
+
+    ``others`` is the average number of cores busy with processes outside this one and its
+    reaped children (from /proc/stat minus getrusage): the honest measure of how contended
+    the timings are, which the load average (it counts this process too) is not.
+    """
+
+    def __enter__(self) -> CpuShare:
+        self.t0, self.busy0, self.mine0 = time.perf_counter(), _busy_seconds(), _my_seconds()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        wall = max(time.perf_counter() - self.t0, 1e-9)
+        busy = _busy_seconds() - self.busy0
+        mine = _my_seconds() - self.mine0
+        self.wall = wall
+        self.mine = mine / wall
+        self.others = max(busy - mine, 0.0) / wall if busy == busy else float("nan")
+
+    def as_dict(self) -> dict:
+        return {
+            "wall_s": self.wall,
+            "cores_this_run": self.mine,
+            "cores_other_processes": self.others,
+        }
+
+
+def _busy_seconds() -> float:
+    """CPU seconds all cores spent busy since boot (NaN where /proc/stat is missing)."""
+    try:
+        fields = [float(x) for x in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+    except (OSError, ValueError):
+        return float("nan")
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _my_seconds() -> float:
+    """CPU seconds of this process and its reaped children."""
+    import resource
+
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        r = resource.getrusage(who)
+        total += r.ru_utime + r.ru_stime
+    return total
+
+
 def update_results(section: str, data: dict, path: Path = RESULTS) -> Path:
     """Replace ``section`` of the JSON file ``path`` (other sections kept), atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -395,6 +444,8 @@ def format_report(res: dict) -> str:
         f"{e['trajectories']} trajectories x {e['frames']} frames, {e['particles']} particles)",
         f"   wall time                 {e['wall_s']:8.1f} s   (target < {e['target_s']:.0f} s: "
         f"{'met' if e['meets_target'] else 'NOT met'})",
+        f"   CPU: this run {e['cpu']['cores_this_run']:.2f} cores, other processes "
+        f"{e['cpu']['cores_other_processes']:.2f} cores on average (of {res['machine']['cores']})",
         f"   trajectories per minute   {e['traj_per_min']:8.0f}",
         f"   particle-substeps / s     {e['particle_substeps_per_s'] / 1e6:8.2f} M (wall, all jobs)"
         f";  {e['particle_substeps_per_s_per_job_in_solver'] / 1e6:.2f} M per job inside the "
@@ -419,6 +470,7 @@ def format_report(res: dict) -> str:
         "",
         f"2. one trajectory per launch vs batched ({p['subset']} of {p['all_trajectories']} "
         f"trajectories, evenly spread, one process, Taichi single-threaded)",
+        f"   other processes used {p['cpu']['cores_other_processes']:.2f} cores on average",
         f"   kernel compile (first launch)            {p['compile_s']:7.2f} s",
         f"   subset, one disc per launch              {p['subset_one_per_launch_s']:7.2f} s  "
         f"({p['one_per_launch_particle_substeps_per_s'] / 1e6:.2f} M particle-substeps/s)",
@@ -473,10 +525,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = apply_overrides(cfg, [f"out={tmp / 'data'}"])
         print(f"generating preset {cfg['name']!r} into {tmp / 'data'} ...", flush=True)
-        e2e = end_to_end(cfg)
+        with CpuShare() as cpu_e2e:
+            e2e = end_to_end(cfg)
+        e2e["cpu"] = cpu_e2e.as_dict()
         print(f"  done in {e2e['wall_s']:.1f} s; one trajectory per launch ...", flush=True)
         subset = args.subset or (8 if args.quick else 32)
-        launch = per_launch(cfg, subset)
+        with CpuShare() as cpu_launch:
+            launch = per_launch(cfg, subset)
+        launch["cpu"] = cpu_launch.as_dict()
     except (gen.GenerationError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

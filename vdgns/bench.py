@@ -37,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from data_gen.bench import RESULTS, load_average, machine_info, update_results
+from data_gen.bench import RESULTS, CpuShare, load_average, machine_info, update_results
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ROOT = REPO / "data" / "paper"
@@ -599,8 +599,12 @@ def format_report(res: dict) -> str:
     lines = [
         f"vdgns benchmark on {res['root']} (torch {res['torch']}, {res['threads']} threads)",
         f"machine: {m['cpu']}, {m['cores']} cores; load average before {m['loadavg']}, "
-        f"after {res['loadavg_after']}; 1-min load at the start of each section: "
-        + ", ".join(f"{k} {v[0] if v else '?'}" for k, v in res["loadavg_by_section"].items()),
+        f"after {res['loadavg_after']}",
+        "other processes used, on average, "
+        + ", ".join(
+            f"{v['cores_other_processes']:.2f} cores during {k}"
+            for k, v in res["cpu_by_section"].items()
+        ),
         "",
         f"data loading (DataLoader, num_workers=0): {d['loader_ms_per_batch']:.1f} ms per batch of "
         f"{t['batch_size']} (HDF5 window {d['hdf5_window_ms_per_state']:.2f} ms + video "
@@ -773,30 +777,34 @@ def run(args: argparse.Namespace) -> dict:
     dm.setup("fit")
     print(f"reading {args.batches} training batches ...", flush=True)
     raws, data = real_batches(dm, args.batches)
-    loads = {"start": load_average()}
+    cpu: dict[str, dict] = {}
     print("(a) graphs ...", flush=True)
-    graphs = bench_graphs(dm, raws, args.rounds + 2)
-    e = int(round(graphs["edges_per_state"] * 8))
-    frames = 8 * int(raws[0]["video"].shape[1])
-    rounds = 5 if args.quick else 9
-    rates = {  # the shapes of the biggest layers as the models compute them, forward + backward
-        "gns": group_rate([(e, 48, 48), (e, 48, 48), (48, e, 48)], rounds),
-        "gns_concatenated_144": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
-        "video": group_rate([(frames, 12288, 256), (12288, frames, 256)], rounds),
-        "edge_elementwise_pass": elementwise_pass(e, 48, rounds),
-    }
-    loads["training"] = load_average()
+    with CpuShare() as share:
+        graphs = bench_graphs(dm, raws, args.rounds + 2)
+        e = int(round(graphs["edges_per_state"] * 8))
+        frames = 8 * int(raws[0]["video"].shape[1])
+        rounds = 5 if args.quick else 9
+        rates = {  # the biggest layers' shapes as the models compute them, forward + backward
+            "gns": group_rate([(e, 48, 48), (e, 48, 48), (48, e, 48)], rounds),
+            "gns_concatenated_144": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
+            "video": group_rate([(frames, 12288, 256), (12288, frames, 256)], rounds),
+            "edge_elementwise_pass": elementwise_pass(e, 48, rounds),
+        }
+    cpu["graphs and rates"] = share.as_dict()
     print("(b) training ...", flush=True)
-    training = bench_training(dm, raws, rates, args)
-    loads["rollouts"] = load_average()
+    with CpuShare() as share:
+        training = bench_training(dm, raws, rates, args)
+    cpu["training"] = share.as_dict()
     print("(c) rollouts ...", flush=True)
-    torch.manual_seed(0)
-    model = VDGNS()
-    model.set_stats(dm.stats)
-    opt = make_optimizer(model)
-    for b in [dm.make_batch(r, dm.noise) for r in raws]:
-        compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
-    rollout = bench_rollouts(dm, model, args)
+    with CpuShare() as share:
+        torch.manual_seed(0)
+        model = VDGNS()
+        model.set_stats(dm.stats)
+        opt = make_optimizer(model)
+        for b in [dm.make_batch(r, dm.noise) for r in raws]:
+            compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
+        rollout = bench_rollouts(dm, model, args)
+    cpu["rollouts"] = share.as_dict()
     print("(d) evaluation ...", flush=True)
     evaluation = bench_evaluation(dm, model, args.evaluation, args.evaluation_preset)
     return {
@@ -806,7 +814,7 @@ def run(args: argparse.Namespace) -> dict:
         "quick": args.quick,
         "machine": machine,
         "loadavg_after": load_average(),
-        "loadavg_by_section": loads,
+        "cpu_by_section": cpu,
         "data": data,
         "graphs": graphs,
         "rates": rates,
