@@ -227,12 +227,52 @@ def test_gns_flops_hand_count() -> None:
     n, e = 6, 10
     node_enc = 2 * n * (3 * 5 + 5 * 4)
     edge_enc = 2 * e * (2 * 5 + 5 * 4)
-    # edge MLP: first layer split into edge (e rows) + sender and receiver (n rows each) parts
-    block = 2 * (e + 2 * n) * (4 * 5) + 2 * e * (5 * 4) + 2 * n * (8 * 5 + 5 * 4)
+    node_mlp = 2 * n * (8 * 5 + 5 * 4)
     decoder = 2 * n * (4 * 5 + 5 * 2)
+    # The architecture: edge MLP(12; 5; 4) on every edge.
+    block = 2 * e * (12 * 5 + 5 * 4) + node_mlp
     assert model.flops(n, e) == node_enc + edge_enc + 2 * block + decoder
+    # As computed (factored): first layer split into edge (e rows) + sender and receiver (n rows
+    # each) parts and the (5 x 4) @ (4 x 5) weight product; the last layer on the n sums; the
+    # edge encoder without its last layer.
+    assert model.factored
+    block = 2 * (e + 2 * n) * (4 * 5) + 2 * 5 * 4 * 4 + 2 * n * (5 * 4) + node_mlp
+    edge_enc = 2 * e * (2 * 5)
+    assert model.computed_flops(n, e) == node_enc + edge_enc + 2 * block + decoder
+    # Plain (per-block residual): split first layer, last layer on the edges.
+    model = GNS(node_in=3, edge_in=2, latent=4, hidden=5, message_passing_steps=2, residual="block")
+    assert not model.factored
+    block = 2 * (e + 2 * n) * (4 * 5) + 2 * e * (5 * 4) + node_mlp
+    edge_enc = 2 * e * (2 * 5 + 5 * 4)
+    assert model.computed_flops(n, e) == node_enc + edge_enc + 2 * block + decoder
     # Table 2 model, one graph of 150 particles and 45 neighbours each.
-    assert GNS().flops(150, 150 * 45) > 0
+    assert 0 < GNS().computed_flops(150, 150 * 45) < 0.6 * GNS().flops(150, 150 * 45)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"n_hidden": 2}, {"hidden": [6, 5]}, {"residual": "none"}, {"latent": 5}]
+)
+def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
+    """The factored processor is the same function as the plain one, gradients included."""
+    x, edge_index, edge_attr = _graph(n=9, seed=4)
+    torch.manual_seed(1)
+    model = GNS(**kwargs)
+    assert model.factored
+    out = model(x, edge_index, edge_attr)
+    (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+    grads = {k: p.grad.clone() for k, p in model.named_parameters()}
+    model.zero_grad()
+    ref = _reference_gns(model, x, edge_index, edge_attr)
+    (ref * torch.linspace(-1, 1, ref.numel()).reshape(ref.shape)).sum().backward()
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-5)
+    for k, p in model.named_parameters():
+        torch.testing.assert_close(grads[k], p.grad, atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_plain_path_when_not_factorable() -> None:
+    assert not GNS(layer_norm=True).factored
+    assert not GNS(residual="block").factored
+    assert not GNS(n_hidden=0).factored
 
 
 # --- Video encoder -------------------------------------------------------------------------

@@ -14,11 +14,13 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     run; then the whole Lightning training loop (HDF5 reads, graphs, step, logging);
 (c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
     MPM solver making the same 3 s (300 frames);
-(d) the full evaluation of a paper run: timed when ``vdgns.callbacks.default_callbacks``
-    exists, otherwise reported as not available yet.
+(d) the full evaluation of a paper run (``vdgns.callbacks.default_callbacks("paper")``): timed
+    with ``--evaluation`` (about an hour on 2 cores), otherwise a marked slot saying how; "not
+    available yet" where the callbacks do not exist.
 
 Everything is printed as a table and stored under the key ``"vdgns"`` of ``bench/results.json``.
-CPU timings are medians of repeated rounds; the load average is recorded beside them.
+CPU timings are medians of repeated rounds; beside them the load average and, per section, the
+CPU that other processes used meanwhile (the honest measure of contention).
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ def ensure_data(root: Path) -> Path:
             f"{root} holds no data set (no metadata.json): make it with `python -m data_gen "
             f"--preset paper --out {root}` or point --root at a folder made by `make data`"
         )
-    print(f"{root} is missing: making it with `python -m data_gen --preset paper` (about a minute)")
+    print(f"{root} is missing: making it with `python -m data_gen --preset paper` (20-30 s)")
     cmd = [sys.executable, "-m", "data_gen", "--preset", "paper", "--out", str(root), "--quiet"]
     if subprocess.run(cmd, cwd=REPO).returncode != 0:
         raise BenchError(f"making the paper data set failed: run `{' '.join(cmd)}` to see why")
@@ -204,14 +206,20 @@ def first_linear_flops(mlp, rows: int) -> int:
 def model_flops(model, n_nodes: float, n_edges: float, batch: int, frames: int) -> dict:
     """Forward and forward+backward FLOPs of one training step of ``model``.
 
-    Backward = 2x forward (input and weight gradients), except the first layer of every MLP fed
-    with data (node/edge encoders, the video's frame MLP), whose input gradient is never needed.
+    Two counts of the GNS: ``gns_*`` counts every Linear of the architecture as Table 2 draws it
+    (``GNS.flops``: the edge MLP's first layer on its 144 inputs), the floor the issue defines;
+    ``gns_*_computed`` counts what ``GNS.forward`` multiplies (``GNS.computed_flops``: split
+    first layer, factored edge latents), a stricter floor. Backward = 2x forward (input and
+    weight gradients), except the first layer of every MLP fed with data (node/edge encoders,
+    the video's frame MLP), whose input gradient is never needed.
     """
     n, e = int(round(n_nodes)), int(round(n_edges))
-    gns_fwd = model.gns.flops(n, e)
     gns_skip = first_linear_flops(model.gns.node_encoder, n)
     gns_skip += first_linear_flops(model.gns.edge_encoder, e)
-    out = {"gns_forward": gns_fwd, "gns_train": 3 * gns_fwd - gns_skip}
+    out = {}
+    for key, fwd in (("", model.gns.flops(n, e)), ("_computed", model.gns.computed_flops(n, e))):
+        out[f"gns_forward{key}"] = fwd
+        out[f"gns_train{key}"] = 3 * fwd - gns_skip
     enc = getattr(model, "video_encoder", None)
     if enc is not None:
         vid_fwd = batch * enc.flops(frames)
@@ -220,9 +228,17 @@ def model_flops(model, n_nodes: float, n_edges: float, batch: int, frames: int) 
     return out
 
 
-def floor_seconds(flops: dict, rates: dict) -> dict:
-    """Matmul floor of one step: FLOPs of each network at the rate of its layer shapes."""
-    out = {"gns": flops["gns_train"] / (rates["gns"]["gflops"] * 1e9)}
+def floor_seconds(flops: dict, rates: dict, key: str = "") -> dict:
+    """Matmul floor of one step: FLOPs of each network at the rate of its layer shapes.
+
+    ``key`` ``""``: the architecture's layers at the faster of the two GNS shape groups (48- and
+    144-wide products), so the floor is a lower bound; ``"_computed"``: what the forward
+    multiplies, at the 48-wide rate.
+    """
+    gns_rate = rates["gns"]["gflops"]
+    if key == "":
+        gns_rate = max(gns_rate, rates["gns_concatenated_144"]["gflops"])
+    out = {"gns": flops[f"gns_train{key}"] / (gns_rate * 1e9)}
     if "video_train" in flops:
         out["video"] = flops["video_train"] / (rates["video"]["gflops"] * 1e9)
     out["total"] = sum(out.values())
@@ -393,8 +409,12 @@ def lightning_fit(model_cls, root: Path, warmup: int, steps: int) -> dict:
     return {"steps": len(stamps) - warmup, "seconds_per_step": sec, "steps_per_s": 1.0 / sec}
 
 
-def bench_training(dm, raws: list[dict], rates: dict, args) -> dict:
-    """(b) for both models: compute step, floor, parts, profile and the Lightning loop."""
+def bench_training(dm, raws: list[dict], shapes: dict, args) -> dict:
+    """(b) for both models: compute step, floor, parts, profile and the Lightning loop.
+
+    ``shapes``: the mm shapes (m, k, n) whose rate sets the floor, ``{"gns": [...], "video":
+    [...]}``; their rate is measured between the rounds of the compute step.
+    """
     from vdgns.modules import VDGNS, Baseline
 
     batches = [dm.make_batch(r, dm.noise) for r in raws]
@@ -410,12 +430,20 @@ def bench_training(dm, raws: list[dict], rates: dict, args) -> dict:
         opt = make_optimizer(model)
         for b in batches[:2]:
             compute_step(model, opt, b)  # warm-up (allocator, oneDNN primitives)
-        sec, rounds = median_rounds(
-            lambda m=model, o=opt: [compute_step(m, o, b) for b in batches], args.rounds
-        )
-        step = sec / len(batches)
+        # compute-step rounds interleaved with mm-rate rounds: both see the same machine state
+        rounds, measured = [], {k: [] for k in ("gns", "gns_concatenated_144", "video")}
+        for _ in range(args.rounds):
+            t0 = time.perf_counter()
+            for b in batches:
+                compute_step(model, opt, b)
+            rounds.append(time.perf_counter() - t0)
+            for k in measured:
+                measured[k].append(group_rate(shapes[k], 3)["gflops"])
+        step = float(np.median(rounds)) / len(batches)
+        rates = {k: {"gflops": float(np.median(v)), "rounds": v} for k, v in measured.items()}
         flops = model_flops(model, n_nodes, n_edges, bs, frames)
         floor = floor_seconds(flops, rates)
+        floor_computed = floor_seconds(flops, rates, "_computed")
         res = {
             "compute_step_s": step,
             "compute_steps_per_s": 1.0 / step,
@@ -423,12 +451,15 @@ def bench_training(dm, raws: list[dict], rates: dict, args) -> dict:
             "rounds_s_per_step": [r / len(batches) for r in rounds],
             "flops": flops,
             "floor_s": floor,
+            "floor_rates": rates,
             "ratio_to_floor": step / floor["total"],
             "meets_target": step / floor["total"] <= FLOOR_TARGET,
+            "floor_computed_s": floor_computed,
+            "ratio_to_floor_computed": step / floor_computed["total"],
             "parts_s": step_parts(model, opt, batches, split_video=name == "vdgns"),
             "profile": profile_step(model, opt, batches[: args.profile_steps]),
         }
-        mm_flops = flops["gns_train"] + flops.get("video_train", 0)
+        mm_flops = flops["gns_train_computed"] + flops.get("video_train", 0)
         mm_time = sum(
             v for k, v in res["profile"]["seconds"].items() if k.startswith(("mat", "LS"))
         )
@@ -501,11 +532,31 @@ def mpm_ground_truth(dm, trajectories: Sequence[int], n_frames: int) -> dict:
     return out
 
 
+class SteadyModel:
+    """A simulator for timing rollouts: the real forward pass every step, then no motion.
+
+    ``predict_acceleration`` runs the wrapped model's full GNS forward on the step's graph and
+    returns ``-velocity`` instead of its prediction, so the particles stay where they are at
+    t = 1 s. A barely trained model's rollouts diverge, and ``rollout`` stops simulating diverged
+    states, which would make the timing depend on the weights; this keeps every state's graph
+    at its true size for all steps.
+    """
+
+    def __init__(self, model) -> None:
+        self.model = model
+        self.stats = model.stats
+
+    def predict_acceleration(self, graph, encoding):
+        self.model.predict_acceleration(graph, encoding)
+        return -graph.velocity
+
+
 def bench_rollouts(dm, model, args) -> dict:
     """(c) rollout steps per second, single and batched, beside the MPM solver."""
     from vdgns.rollout import rollout
 
     model.eval()
+    steady = SteadyModel(model)
     ds = dm.dataset("test")
     sizes = np.array(ds.info.n_particles)
     single = [int(np.argsort(sizes)[len(sizes) // 2])]  # the median-sized test trajectory
@@ -514,20 +565,21 @@ def bench_rollouts(dm, model, args) -> dict:
     window, batch, _ = test_states(dm, single)
     enc, enc_s = encodings(model, dm, single)
     out["encode_one_video_s"] = enc_s
-    rollout(model, window, batch, enc, 3)  # warm-up
+    rollout(steady, window, batch, enc, 3)  # warm-up
     t0 = time.perf_counter()
-    rollout(model, window, batch, enc, args.rollout_steps)
+    _, diverged = rollout(steady, window, batch, enc, args.rollout_steps)
     sec = time.perf_counter() - t0
-    out.update(single_steps=args.rollout_steps, single_s=sec)
+    out.update(single_steps=args.rollout_steps, single_s=sec, single_diverged=int(diverged.sum()))
     out["single_steps_per_s"] = args.rollout_steps / sec
     window, batch, _ = test_states(dm, everyone)
     enc, enc_s = encodings(model, dm, everyone)
     out.update(batched_trajectories=len(everyone), batched_particles=int(sizes.sum()))
     out["encode_all_videos_s"] = enc_s
     t0 = time.perf_counter()
-    rollout(model, window, batch, enc, args.batched_steps)
+    _, diverged = rollout(steady, window, batch, enc, args.batched_steps)
     sec = time.perf_counter() - t0
     out.update(batched_steps=args.batched_steps, batched_s=sec)
+    out["batched_diverged"] = int(diverged.sum())
     out["batched_steps_per_s"] = args.batched_steps / sec
     out["batched_state_steps_per_s"] = len(everyone) * args.batched_steps / sec
     out["batched_300_steps_s_extrapolated"] = 300 * sec / args.batched_steps
@@ -556,7 +608,7 @@ def bench_evaluation(dm, model, run_it: bool, preset: str = "paper") -> dict:
         return {
             "available": True,
             "ran": False,
-            "note": "not run: add --evaluation (minutes to tens of minutes on 2 cores)",
+            "note": "not run here: python -m vdgns.bench --evaluation (10-15 min on 2 idle cores)",
         }
     import lightning as L
 
@@ -641,11 +693,25 @@ def format_report(res: dict) -> str:
     row("  steps/s", lambda x: f"{x['compute_steps_per_s']:.2f}")
     row("  samples/s", lambda x: f"{x['compute_samples_per_s']:.1f}")
     row(
-        "GFLOP per step (fwd+bwd)",
+        "GFLOP/step, layers (fwd+bwd)",
         lambda x: f"{(x['flops']['gns_train'] + x['flops'].get('video_train', 0)) / 1e9:.2f}",
     )
-    row("floor at torch.mm rate", lambda x: f"{1e3 * x['floor_s']['total']:.1f} ms")
+    row(
+        "GFLOP/step, as computed",
+        lambda x: (
+            f"{(x['flops']['gns_train_computed'] + x['flops'].get('video_train', 0)) / 1e9:.2f}"
+        ),
+    )
+    row("  mm rate, GNS 48 shapes", lambda x: f"{x['floor_rates']['gns']['gflops']:.0f} GF/s")
+    row(
+        "  mm rate, GNS 144 shapes",
+        lambda x: f"{x['floor_rates']['gns_concatenated_144']['gflops']:.0f} GF/s",
+    )
+    row("  mm rate, video shapes", lambda x: f"{x['floor_rates']['video']['gflops']:.0f} GF/s")
+    row("floor: the layers at mm rate", lambda x: f"{1e3 * x['floor_s']['total']:.1f} ms")
     row("  ratio to floor (target 1.5)", lambda x: f"{x['ratio_to_floor']:.2f}x")
+    row("floor: as computed", lambda x: f"{1e3 * x['floor_computed_s']['total']:.1f} ms")
+    row("  ratio to that floor", lambda x: f"{x['ratio_to_floor_computed']:.2f}x")
     row("  matmul rate inside the step", lambda x: f"{x['in_situ_matmul_gflops']:.1f} GF/s")
     for k in ("encoding", "gns_forward", "backward", "adam"):
         row(f"  part: {k}", lambda x, k=k: f"{1e3 * x['parts_s'][k]:.1f} ms")
@@ -681,19 +747,23 @@ def format_report(res: dict) -> str:
         load = d["loader_ms_per_batch"] / 1e3
         graph = g["total_train_noise_ms_per_state"] * t["batch_size"] / 1e3
 
-        def rest(x: dict) -> str:
-            other = x["lightning"]["seconds_per_step"] - load - graph - x["compute_step_s"]
-            return f"{1e3 * other:.0f} ms"
+        def extra(x: dict) -> str:
+            return f"{1e3 * (x['lightning']['seconds_per_step'] - x['compute_step_s']):.0f} ms"
 
+        row("  minus the compute step", extra)
         lines.append(
-            f"    = loading {1e3 * load:.0f} ms + graphs {1e3 * graph:.0f} ms + compute step "
-            "+ rest:"
+            f"      (of which loading {1e3 * load:.0f} ms + graphs {1e3 * graph:.0f} ms; the rest "
+            "is Lightning and logging, or noise:"
         )
-        row("  rest (Lightning, logging, noise)", rest)
+        lines.append("       the fit draws other batches, whose sizes vary by +-40 %)")
     mp = r["mpm"]
     lines += [
         "",
-        "(c) rollout from t = 1 s (model after the benchmark's few training steps)",
+        "(c) rollout from t = 1 s: every step the graph and the GNS forward of VDGNS (weights "
+        "after a few steps),",
+        "    then the particles are held still (SteadyModel), so no state diverges and every "
+        f"graph keeps its size (diverged: {r['single_diverged']} single, "
+        f"{r['batched_diverged']} batched)",
         f"    one trajectory ({r['single_particles']} particles): {r['single_steps']} steps in "
         f"{r['single_s']:.2f} s = {r['single_steps_per_s']:.1f} steps/s",
         f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} "
@@ -714,7 +784,8 @@ def format_report(res: dict) -> str:
     if e.get("ran"):
         lines.append(
             f"    {e['seconds']:.0f} s in all (Trainer.test, callbacks of preset "
-            f"{e['callbacks_preset']!r}, model after a few training steps)"
+            f"{e['callbacks_preset']!r}, model after a few training steps; other processes "
+            f"used {res['cpu_by_section']['evaluation']['cores_other_processes']:.2f} cores)"
         )
         for k, v in e["parts_s"].items():
             lines.append(f"      {k:<20} {v:8.1f} s")
@@ -759,7 +830,7 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
     args.batched_steps = args.batched_steps or (2 if q else 10)
     args.profile_steps = 2 if q else 3
     args.lightning_warmup = 2 if q else 3
-    args.lightning_steps = 3 if q else 10
+    args.lightning_steps = 3 if q else 20
     args.mpm_batched = not q
     return args
 
@@ -784,16 +855,17 @@ def run(args: argparse.Namespace) -> dict:
         e = int(round(graphs["edges_per_state"] * 8))
         frames = 8 * int(raws[0]["video"].shape[1])
         rounds = 5 if args.quick else 9
-        rates = {  # the biggest layers' shapes as the models compute them, forward + backward
-            "gns": group_rate([(e, 48, 48), (e, 48, 48), (48, e, 48)], rounds),
-            "gns_concatenated_144": group_rate([(e, 144, 48), (e, 48, 144), (144, e, 48)], rounds),
-            "video": group_rate([(frames, 12288, 256), (12288, frames, 256)], rounds),
-            "edge_elementwise_pass": elementwise_pass(e, 48, rounds),
+        shapes = {  # the biggest layers' shapes as the models compute them, forward + backward
+            "gns": [(e, 48, 48), (e, 48, 48), (48, e, 48)],
+            "gns_concatenated_144": [(e, 144, 48), (e, 48, 144), (144, e, 48)],
+            "video": [(frames, 12288, 256), (12288, frames, 256)],
         }
+        rates = {k: group_rate(v, rounds) for k, v in shapes.items()}
+        rates["edge_elementwise_pass"] = elementwise_pass(e, 48, rounds)
     cpu["graphs and rates"] = share.as_dict()
     print("(b) training ...", flush=True)
     with CpuShare() as share:
-        training = bench_training(dm, raws, rates, args)
+        training = bench_training(dm, raws, shapes, args)
     cpu["training"] = share.as_dict()
     print("(c) rollouts ...", flush=True)
     with CpuShare() as share:
@@ -806,7 +878,9 @@ def run(args: argparse.Namespace) -> dict:
         rollout = bench_rollouts(dm, model, args)
     cpu["rollouts"] = share.as_dict()
     print("(d) evaluation ...", flush=True)
-    evaluation = bench_evaluation(dm, model, args.evaluation, args.evaluation_preset)
+    with CpuShare() as share:
+        evaluation = bench_evaluation(dm, model, args.evaluation, args.evaluation_preset)
+    cpu["evaluation"] = share.as_dict()
     return {
         "root": str(root),
         "torch": torch.__version__,

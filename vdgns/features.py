@@ -134,7 +134,7 @@ def wall_distances(pos: Tensor, bounds: Tensor, radius: float) -> Tensor:
 
 def edge_attributes(pos: Tensor, edge_index: Tensor) -> Tensor:
     """(E, 3) raw ``[|d|, d_x, d_y]`` with d = x_receiver - x_sender."""
-    d = pos[edge_index[1]] - pos[edge_index[0]]
+    d = pos.index_select(0, edge_index[1]) - pos.index_select(0, edge_index[0])
     return torch.cat([d.norm(dim=1, keepdim=True), d], dim=1)
 
 

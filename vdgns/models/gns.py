@@ -84,28 +84,82 @@ class InteractionNetwork(MessagePassing):
     def edge_update(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
         """:math:`\\phi_e([e_{ij}, v_j, v_i])` (``j`` sender, ``i`` receiver).
 
-        The first layer of :math:`\\phi_e` is applied as ``W_e e_ij + (W_s v)_j + (W_r v)_i``: the
-        same numbers as the layer on the concatenation, but the sender and receiver parts are
-        multiplied once per node instead of once per edge (about 40 edges per node here), and
-        the (E, 3 latent) concatenation is never built.
+        The first layer of :math:`\\phi_e` is applied as ``W_e e_ij + (W_s v + b)_j + (W_r v)_i``:
+        the same numbers as the layer on the concatenation, but the sender and receiver parts (and
+        the bias) are computed once per node instead of once per edge (about 40 edges per node
+        here), and the (E, 3 latent) concatenation is never built. ``index_select`` gathers
+        (its backward is ``index_add_``; advanced indexing's ``index_put_`` is ~3x slower on CPU).
         """
         first = self.edge_mlp.linears[0]
         w, lat = first.weight, self.latent
-        h = F.linear(edge_attr, w[:, :lat], first.bias)
-        h = h + F.linear(x, w[:, lat : 2 * lat])[edge_index[0]]
-        h = h + F.linear(x, w[:, 2 * lat :])[edge_index[1]]
+        h = F.linear(edge_attr, w[:, :lat])
+        h = h + F.linear(x, w[:, lat : 2 * lat], first.bias).index_select(0, edge_index[0])
+        h = h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
         return self.edge_mlp.layers[1:](h)
+
+    def forward_factored(
+        self,
+        x: Tensor,
+        edge_index: Tensor,
+        hidden: Tensor,
+        weight: Tensor,
+        bias: Tensor,
+        degree: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        r"""The same block with the edge latents kept *before* their last linear layer.
+
+        The edge MLPs (encoder and blocks) end in a linear layer, ``e = W h + c``, whose only
+        consumers are linear too: the next block's first layer and the sum at the receivers. So
+        ``e`` never has to exist: the first layer becomes ``(W_e W) h + (W_e c + b + W_s v)_j +
+        (W_r v)_i`` (a 48x48 product of weights, once per step) and the sum at node ``i`` is
+        :math:`W \sum_j h_{ij} + \deg(i)\, c`. That removes one (E x 48) @ (48 x 48) product in
+        forward and two in backward per block, and the passes over its (E, 48) output. Same
+        numbers as :meth:`forward` up to rounding (``GNS`` uses it when nothing sits after the
+        edge MLPs' last layer: no LayerNorm, no per-block residual).
+
+        Args:
+            x: ``(N, latent)`` node latents.
+            edge_index: ``(2, E)``.
+            hidden: ``(E, H)`` edge latents before the last linear layer of their MLP.
+            weight, bias: that layer, ``(latent, H)`` and ``(latent,)``.
+            degree: ``(N, 1)`` number of incoming edges per node (float).
+
+        Returns:
+            ``(node latents, hidden, weight, bias)`` of the block's output, in the same form.
+        """
+        first, last = self.edge_mlp.linears[0], self.edge_mlp.linears[-1]
+        w, lat = first.weight, self.latent
+        w_e = w[:, :lat]
+        sender = F.linear(x, w[:, lat : 2 * lat], F.linear(bias, w_e, first.bias))
+        h = torch.addmm(sender.index_select(0, edge_index[0]), hidden, (w_e @ weight).t())
+        h = h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
+        h = self.edge_mlp.layers[1:-1](h)
+        summed = self.propagate(edge_index, message_in=h, size=(x.size(0), x.size(0)))
+        aggregated = F.linear(summed, last.weight) + degree * last.bias
+        return self.node_mlp(torch.cat([x, aggregated], dim=-1)), h, last.weight, last.bias
 
     def message(self, message_in: Tensor) -> Tensor:
         """The message of an edge is its updated latent (summed at the receiver)."""
         return message_in
 
     def flops(self, n_nodes: int, n_edges: int) -> int:
-        """Matmul FLOPs of one block as computed (see :meth:`edge_update` and :meth:`GNS.flops`)."""
-        first = self.edge_mlp.linears[0]
-        split = 2 * first.out_features * self.latent * (n_edges + 2 * n_nodes)
-        rest = self.edge_mlp.flops(n_edges) - 2 * first.in_features * first.out_features * n_edges
-        return split + rest + self.node_mlp.flops(n_nodes)
+        """Matmul FLOPs of the block's layers: ``2 * in * out`` per row of every Linear."""
+        return self.edge_mlp.flops(n_edges) + self.node_mlp.flops(n_nodes)
+
+    def computed_flops(self, n_nodes: int, n_edges: int, factored: bool) -> int:
+        """Matmul FLOPs as :meth:`forward` (``factored=False``) or :meth:`forward_factored`
+        computes them: the first layer split into an edge part and per-node sender/receiver
+        parts; factored, also without the last layer on the edges (it runs on the ``n_nodes``
+        sums instead) plus the ``latent^3`` weight product."""
+        lins = self.edge_mlp.linears
+        first, lat = lins[0], self.latent
+        total = 2 * first.out_features * lat * (n_edges + 2 * n_nodes)
+        middle = sum(2 * lin.in_features * lin.out_features for lin in lins[1:-1])
+        last = 2 * lins[-1].in_features * lins[-1].out_features
+        total += middle * n_edges + self.node_mlp.flops(n_nodes)
+        if factored:
+            return total + last * n_nodes + 2 * first.out_features * lat * lat
+        return total + last * n_edges
 
     def __repr__(self) -> str:
         res = ", residual" if self.residual else ""
@@ -199,16 +253,40 @@ class GNS(nn.Module):
             x: ``(N, node_in)`` node features.
             edge_index: ``(2, E)`` long, row 0 senders, row 1 receivers.
             edge_attr: ``(E, edge_in)`` edge features.
+
+        In the paper's configuration (and any without LayerNorm or per-block residuals) the edge
+        latents stay factored through the processor (:attr:`factored`,
+        :meth:`InteractionNetwork.forward_factored`): the same function, ~1.5x faster to train.
         """
         self._check_inputs(x, edge_index, edge_attr)
-        node = self.node_encoder(x)
-        edge = self.edge_encoder(edge_attr)
-        encoded = node
-        for block in self.processor:
-            node, edge = block(node, edge_index, edge)
+        node = encoded = self.node_encoder(x)
+        if self.factored:
+            enc = self.edge_encoder
+            hidden, last = enc.layers[:-1](edge_attr), enc.linears[-1]
+            weight, bias = last.weight, last.bias
+            degree = torch.bincount(edge_index[1], minlength=x.shape[0]).to(hidden.dtype)
+            for block in self.processor:
+                node, hidden, weight, bias = block.forward_factored(
+                    node, edge_index, hidden, weight, bias, degree[:, None]
+                )
+        else:
+            edge = self.edge_encoder(edge_attr)
+            for block in self.processor:
+                node, edge = block(node, edge_index, edge)
         if self.residual == "processor":
             node = node + encoded
         return self.decoder(node)
+
+    @property
+    def factored(self) -> bool:
+        """Whether :meth:`forward` keeps the edge latents factored (see
+        :meth:`InteractionNetwork.forward_factored`): the edge MLPs end in a bare linear layer
+        (no LayerNorm), every block's edge MLP has a hidden layer, and no per-block residual adds
+        the edge latents up."""
+        mlps = [self.edge_encoder, *(b.edge_mlp for b in self.processor)]
+        plain = all(m.layer_norm is None and not m.activate_output for m in mlps)
+        hidden = all(len(b.edge_mlp.linears) > 1 for b in self.processor)
+        return plain and hidden and self.residual != "block"
 
     def _check_inputs(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> None:
         """Clear errors for the usual mistakes (swapped arguments, wrong feature sizes)."""
@@ -229,15 +307,27 @@ class GNS(nn.Module):
             )
 
     def flops(self, n_nodes: int, n_edges: int) -> int:
-        """Forward-pass FLOPs of one graph of ``n_nodes`` nodes and ``n_edges`` edges.
+        """Forward-pass FLOPs of the architecture on a graph of ``n_nodes`` nodes, ``n_edges`` edges.
 
         ``2 * in * out`` per row of every Linear (a multiply-add is 2 FLOPs): node MLPs run on
-        ``n_nodes`` rows, edge MLPs on ``n_edges`` rows. Biases, activations, LayerNorm,
-        concatenations, gathers and the scatter-sum are not counted, so this is the matmul
-        floor a benchmark compares the measured speed with.
+        ``n_nodes`` rows, edge MLPs on ``n_edges`` rows, the edge MLP's first layer on its full
+        ``3 * latent`` input, as the paper's Table 2 draws the network. Biases, activations,
+        LayerNorm, concatenations, gathers and the scatter-sum are not counted: this is the
+        matmul floor a benchmark compares the measured speed with. :meth:`computed_flops` counts
+        what :meth:`forward` actually multiplies (fewer).
         """
         total = self.node_encoder.flops(n_nodes) + self.edge_encoder.flops(n_edges)
         total += sum(block.flops(n_nodes, n_edges) for block in self.processor)
+        return total + self.decoder.flops(n_nodes)
+
+    def computed_flops(self, n_nodes: int, n_edges: int) -> int:
+        """Matmul FLOPs :meth:`forward` performs (see :meth:`InteractionNetwork.computed_flops`)."""
+        factored = self.factored
+        total = self.node_encoder.flops(n_nodes) + self.edge_encoder.flops(n_edges)
+        if factored:
+            last = self.edge_encoder.linears[-1]
+            total -= 2 * last.in_features * last.out_features * n_edges
+        total += sum(b.computed_flops(n_nodes, n_edges, factored) for b in self.processor)
         return total + self.decoder.flops(n_nodes)
 
     def __repr__(self) -> str:

@@ -95,15 +95,16 @@ class VideoEncoder(nn.Module):
         """
         batch, frames = self._check_video(video)
         dtype = self.head.weight.dtype
-        if video.dtype == torch.uint8:
-            video = video.to(dtype) / 255.0
-        elif video.is_floating_point():
-            video = video.to(dtype)
-        else:
+        if video.dtype != torch.uint8 and not video.is_floating_point():
             raise ValueError(
                 f"VideoEncoder: video must be float in [0, 1] or uint8, got {video.dtype}"
             )
-        encoded = self.frame_encoder(video.reshape(batch * frames, -1))  # (B * F, 192)
+        pixels = video.reshape(batch * frames, -1).to(dtype)
+        first = self.frame_encoder.linears[0]
+        # uint8: the 1/255 goes into the first product (alpha), not a pass over every pixel.
+        scale = 1.0 / 255.0 if video.dtype == torch.uint8 else 1.0
+        hidden = torch.addmm(first.bias, pixels, first.weight.t(), alpha=scale)
+        encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
         sequence = self.projection(encoded).reshape(batch, frames, -1)  # (B, F, 32)
         outputs, _ = self.lstm(sequence)  # (B, F, hidden)
         if lengths is None:
