@@ -314,7 +314,7 @@ def compare(
     """Compare a VDGNS and a baseline run (default: the latest finished ones); log it if ``log``."""
     uri = tracking.resolve_tracking_uri(tracking_uri)
     tracking.configure_client()
-    tracking.check_reachable(uri)
+    tracking.prepare_store(uri)
     vrun = find_run(uri, experiment, "vdgns", vdgns_run)
     brun = find_run(uri, experiment, "baseline", baseline_run)
     hashes = (

@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     tracking.configure_client()
-    tracking.check_reachable(uri)
+    tracking.prepare_store(uri)
     run = tracking.get_run(uri, args.run_id)
     tags = run.data.tags
     preset = args.preset or (tags.get("preset") if tags.get("preset") in PRESETS else "paper")

@@ -146,7 +146,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
     trainer, model, dm = cli.trainer, cli.model, cli.datamodule
     uri = tracking.resolve_tracking_uri(cfg.mlflow.tracking_uri)
     tracking.configure_client()
-    tracking.check_reachable(uri)
+    tracking.prepare_store(uri)
     rank0 = rank_zero_only.rank == 0
 
     run_id = ckpt_path = None

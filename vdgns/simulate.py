@@ -617,7 +617,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     if not args.seconds > 0:
         raise SimulationError(f"--seconds {args.seconds:g} must be positive")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
-    tracking.check_reachable(uri)
+    tracking.prepare_store(uri)
     trained = load_trained_run(uri, args.run_id, args.device)
     n_steps = max(1, round(args.seconds / trained.dt))
 

@@ -7,6 +7,7 @@ import os
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
+from pathlib import Path
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
@@ -55,6 +56,36 @@ def check_reachable(uri: str, timeout: float = 5.0) -> None:
         f"embedded store instead: unset MLFLOW_TRACKING_URI / pass --mlflow.tracking_uri "
         f"{DEFAULT_TRACKING_URI}"
     )
+
+
+def prepare_store(uri: str) -> None:
+    """Make the store ready before a run uses it.
+
+    HTTP: :func:`check_reachable`. SQLite: create (or migrate) the database under an exclusive
+    file lock (``<db>.lock`` beside it), so that two runs started at once on a fresh store do not
+    both run MLflow's schema migrations (the loser fails with ``duplicate column name``).
+    """
+    check_reachable(uri)
+    if not uri.startswith("sqlite:///"):
+        return
+    import mlflow
+
+    try:
+        import fcntl
+    except ImportError:  # Windows: no flock; start concurrent runs on a fresh store one by one
+        mlflow.MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+        return
+
+    path = Path(uri[len("sqlite:///") :])
+    if path.name in ("", ":memory:"):
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            mlflow.MlflowClient(tracking_uri=uri).search_experiments(max_results=1)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def configure_client() -> None:
