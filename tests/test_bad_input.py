@@ -116,7 +116,23 @@ def test_cli_errors(tiny_data, tmp_path):
         f"sqlite:///{tmp_path}/mlflow.db",
     ]
     r = cli("--model", "vdgns", *base, "--model.gns.latnt_size", "3", cwd=tmp_path)
-    assert r.returncode == 2 and "unrecognized arguments: --model.gns.latnt_size" in r.stderr
+    assert r.returncode == 2 and "unknown option --model.gns.latnt_size" in r.stderr
+    assert "did you mean --model.gns.latent_size" in r.stderr and "Traceback" not in r.stderr
+    # two at once, each with its closest keys; a valid nested key and a list append pass
+    r = cli(
+        "--model",
+        "vdgns",
+        *base,
+        "--data.batchsize",
+        "3",
+        "--trainer.max_epohcs",
+        "2",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 2 and "unknown options --data.batchsize" in r.stderr
+    assert "did you mean --data.batch_size" in r.stderr and "--trainer.max_epochs" in r.stderr
+    r = cli("--model", "vdgns", *base, "--trainer.max_epochs", "0", "--print_config", cwd=tmp_path)
+    assert r.returncode == 0 and "max_epochs: 0" in r.stdout
     r = cli("--model", "vdgns", *base, "--data.batch_size", "abc", cwd=tmp_path)
     assert r.returncode == 2 and 'Parser key "data.batch_size"' in r.stderr and "int" in r.stderr
     r = cli("--model", "gns2", *base, cwd=tmp_path)

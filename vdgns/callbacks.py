@@ -258,16 +258,12 @@ def _sibling(trainer: Trainer, kind: type[EvaluationCallback]) -> EvaluationCall
     return next((cb for cb in trainer.callbacks if isinstance(cb, kind)), None)
 
 
-class OneStepMSE(EvaluationCallback):
-    """Table 1: one-step MSE per material (mean, std, 95 % CI) and the encoding variance.
+class _StateSampled(EvaluationCallback):
+    """A callback over every ``state_stride``-th state of a split, paired with videos by ``seed``,
+    ``max_nodes`` particles per forward pass; ``evaluate`` is the :mod:`vdgns.evaluation`
+    function that does the work."""
 
-    Args:
-        state_stride: every n-th state of the test split (1: all, the paper's).
-        seed: seed of the state-video pairing.
-        max_nodes: particles per forward pass.
-    """
-
-    key = "one_step"
+    evaluate: Any
 
     def __init__(
         self,
@@ -279,14 +275,28 @@ class OneStepMSE(EvaluationCallback):
         super().__init__(every_n_epochs)
         self.state_stride, self.seed, self.max_nodes = state_stride, seed, max_nodes
 
-    def compute(self, trainer, pl_module) -> evaluation.OneStepResult:
-        return evaluation.one_step(
+    def compute(self, trainer, pl_module):
+        return self.evaluate(
             pl_module,
             trainer.datamodule,
             state_stride=self.state_stride,
             seed=self.seed,
             max_nodes=self.max_nodes,
         )
+
+
+class OneStepMSE(_StateSampled):
+    """Table 1: one-step MSE per material (mean, std, 95 % CI) and the encoding variance.
+
+    Args:
+        state_stride: every n-th state of the test split (1: all, the paper's).
+        seed: seed of the state-video pairing.
+        max_nodes: particles per forward pass.
+    """
+
+    key = "one_step"
+
+    evaluate = staticmethod(evaluation.one_step)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         table = result.table()
@@ -627,7 +637,7 @@ class Linearity(EvaluationCallback):
         return {"r2": result.r2, "labels": result.materials}
 
 
-class FrictionSweep(EvaluationCallback):
+class FrictionSweep(_StateSampled):
     """One-step MSE per friction angle of the sweep split (water-like 0 deg to sand 45 deg).
 
     The baseline gets the sand one-hot at every angle. For VDGNS the sweep videos' encodings
@@ -640,24 +650,7 @@ class FrictionSweep(EvaluationCallback):
 
     key = "friction"
 
-    def __init__(
-        self,
-        state_stride: int = 1,
-        seed: int = 0,
-        max_nodes: int = MAX_NODES,
-        every_n_epochs: int | None = None,
-    ) -> None:
-        super().__init__(every_n_epochs)
-        self.state_stride, self.seed, self.max_nodes = state_stride, seed, max_nodes
-
-    def compute(self, trainer, pl_module) -> evaluation.FrictionResult:
-        return evaluation.friction_sweep(
-            pl_module,
-            trainer.datamodule,
-            state_stride=self.state_stride,
-            seed=self.seed,
-            max_nodes=self.max_nodes,
-        )
+    evaluate = staticmethod(evaluation.friction_sweep)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         for i in range(len(result.angles)):

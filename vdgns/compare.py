@@ -378,11 +378,9 @@ def main(argv: list[str] | None = None) -> str | None:
 
 def cli_main(argv: list[str] | None = None) -> int:
     """``main`` with user errors as one line on stderr and exit status 2."""
-    from vdgns.errors import friendly
+    from vdgns.errors import run_main
 
-    with friendly():
-        main(argv)
-    return 0
+    return run_main(main, argv)
 
 
 if __name__ == "__main__":

@@ -26,3 +26,10 @@ def friendly():
     except user_errors() as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+
+
+def run_main(main, *args) -> int:
+    """``main(*args)`` of an entry point with user errors as one line on stderr, exit status 2."""
+    with friendly():
+        main(*args)
+    return 0

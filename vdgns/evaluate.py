@@ -246,11 +246,10 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
 
 
 def cli_main() -> int:
-    from vdgns.errors import friendly
+    """``main`` with user errors as one line on stderr and exit status 2."""
+    from vdgns.errors import run_main
 
-    with friendly():
-        main()
-    return 0
+    return run_main(main)
 
 
 if __name__ == "__main__":

@@ -95,6 +95,10 @@ def build_cli(model: str, preset: str, args: list[str]):
             parser.link_arguments("data.history", "model.history")
             parser.link_arguments("seed_everything", "data.seed", compute_fn=_seed_of)
 
+        def parse_arguments(self, parser, args) -> None:
+            check_options(parser, args)
+            super().parse_arguments(parser, args)
+
     description = f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (
         __doc__ or ""
     )
@@ -112,6 +116,34 @@ def build_cli(model: str, preset: str, args: list[str]):
             "prog": "python -m vdgns.fit",
         },
     )
+
+
+def check_options(parser, args) -> None:
+    """A :class:`UsageError` naming the closest valid options for every unknown ``--option``.
+
+    Only options that no known option explains are reported: not a known key, an abbreviation
+    of one, or a key below a known group (``--trainer.callbacks...``, ``--model.gns...``).
+    """
+    import difflib
+
+    known = [k for k in parser._option_string_actions if k.startswith("--")]
+    # groups whose sub-keys the parser does not list (a callback's init_args, a logger's)
+    free = [k for k in known if not any(o.startswith(k + ".") for o in known)]
+    bad = []
+    for token in args or []:
+        if not token.startswith("--") or "+" in token:
+            continue
+        key = token.split("=", 1)[0]
+        if any(k.startswith(key) for k in known) or any(key.startswith(k + ".") for k in free):
+            continue
+        close = difflib.get_close_matches(key, known, n=3, cutoff=0.6)
+        hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        bad.append(f"{key}{hint}")
+    if bad:
+        raise UsageError(
+            f"unknown option{'s' if len(bad) > 1 else ''} {', '.join(bad)}; "
+            "`python -m vdgns.fit --help` lists every option"
+        )
 
 
 def _seed_of(seed) -> int:
@@ -281,11 +313,10 @@ def _flatten(text: str) -> dict[str, str]:
 
 
 def cli_main() -> int:
-    from vdgns.errors import friendly
+    """``main`` with user errors as one line on stderr and exit status 2."""
+    from vdgns.errors import run_main
 
-    with friendly():
-        main()
-    return 0
+    return run_main(main)
 
 
 if __name__ == "__main__":
