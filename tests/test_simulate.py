@@ -159,15 +159,21 @@ def test_video_files(tmp_path):
     with pytest.raises(SimulationError, match="unknown format '.txt'"):
         (tmp_path / "v.txt").write_text("x")
         simulate.read_video_file(tmp_path / "v.txt")
-    (tmp_path / "v.mp4").write_bytes(b"\0" * 16)
-    try:
-        import cv2  # noqa: F401
-    except ImportError:
-        try:
-            import imageio  # noqa: F401
-        except ImportError:
-            with pytest.raises(SimulationError, match="pip install imageio imageio-ffmpeg"):
-                simulate.read_video_file(tmp_path / "v.mp4")
+    # an mp4 (ffmpeg, lossy): 30 fps, 96 x 96, a red square on black, read back and converted
+    import imageio.v3 as iio
+
+    movie = np.zeros((6, 96, 96, 3), np.uint8)
+    movie[:, 30:66, 30:66] = [255, 0, 0]
+    iio.imwrite(tmp_path / "v.mp4", movie, fps=30)
+    raw, notes = simulate.read_video_file(tmp_path / "v.mp4")
+    assert raw.shape == (6, 96, 96, 3) and raw.dtype == np.uint8
+    assert np.abs(raw[:, 40:56, 40:56].astype(int) - [255, 0, 0]).mean() < 12
+    assert raw[:, :20, :20].max() < 30 and "30 fps" in notes[0]
+    video, conv = to_model_video(raw)
+    assert video.shape == (6, 64, 64, 3) and any("96" in n for n in conv)
+    (tmp_path / "bad.mp4").write_bytes(b"\0" * 16)
+    with pytest.raises(SimulationError, match="cannot be read as a movie"):
+        simulate.read_video_file(tmp_path / "bad.mp4")
 
 
 def test_command_line_errors(runs, tmp_path, capsys, monkeypatch):

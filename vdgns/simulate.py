@@ -7,7 +7,7 @@ VideoEncoder, and rolls the GNS out from an initial state of your choice::
     python -m vdgns.simulate --run-id ID --test-video 3 --test-state 5 --out outputs/traj.npz
 
 The video: ``--video FILE`` (``.npy``/``.npz`` array (F, H, W, 3) uint8, ``.gif``, or ``.mp4``
-etc. when ``imageio[ffmpeg]`` or ``opencv-python`` is installed) or ``--test-video K``, the video
+etc., read with imageio's bundled ffmpeg) or ``--test-video K``, the video
 of test trajectory K of the run's data set. A video that is grey, RGBA, channels-first, float or
 of another (near-square) size is converted to (F, 64, 64, 3) uint8, and every conversion is
 printed. The initial state: ``--disc CX CY R``, a disc of particles at rest sampled as the data
@@ -74,10 +74,10 @@ def read_video_file(path: str | Path) -> tuple[np.ndarray, list[str]]:
     if suffix in (".gif", ".png", ".webp"):
         return _read_animation(path)
     if suffix in VIDEO_SUFFIXES:
-        return _read_movie(path), []
+        return _read_movie(path)
     raise SimulationError(
         f"--video {path}: unknown format {suffix!r}; give a .npy/.npz array (F, H, W, 3), "
-        f"a .gif, or a movie ({', '.join(VIDEO_SUFFIXES)}) with imageio-ffmpeg installed"
+        f"a .gif, or a movie ({', '.join(VIDEO_SUFFIXES)})"
     )
 
 
@@ -102,31 +102,33 @@ def _read_animation(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.stack(frames), notes
 
 
-def _read_movie(path: Path) -> np.ndarray:
+def _read_movie(path: Path) -> tuple[np.ndarray, list[str]]:
+    """Every frame of a movie file (imageio with its bundled ffmpeg), and a note on its fps."""
     try:
         import imageio.v3 as iio
-
-        return np.asarray(iio.imread(path))
-    except ImportError:
-        pass
-    try:
-        import cv2
     except ImportError:
         raise SimulationError(
-            f"--video {path}: reading {path.suffix} needs a video decoder and none is installed: "
-            f"`pip install imageio imageio-ffmpeg` (or opencv-python), or convert it first, e.g. "
+            f"--video {path}: reading {path.suffix} needs imageio and imageio-ffmpeg (dependencies "
+            f"of vdgns: `pip install imageio imageio-ffmpeg`), or convert it first, e.g. "
             f"`ffmpeg -i {path.name} -vf scale=64:64 -r 20 clip.gif`"
         ) from None
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    ok, frame = cap.read()
-    while ok:
-        frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-        ok, frame = cap.read()
-    cap.release()
-    if not frames:
-        raise SimulationError(f"--video {path}: OpenCV read no frames from it")
-    return np.stack(frames)
+    try:
+        frames = np.asarray(iio.imread(path))
+        fps = iio.immeta(path).get("fps")
+    except Exception as e:  # imageio raises many kinds for a broken or unsupported file
+        raise SimulationError(
+            f"--video {path} cannot be read as a movie ({type(e).__name__}: {e}); convert it, "
+            f"e.g. `ffmpeg -i {path.name} -vf scale=64:64 -r 20 clip.gif`"
+        ) from None
+    if frames.ndim == 3:  # a single frame
+        frames = frames[None]
+    notes = []
+    if fps and abs(float(fps) - 20.0) > 0.5:
+        notes.append(
+            f"{path.name} plays at {float(fps):.0f} fps; the training videos are 20 fps (its "
+            "frames are used as they are)"
+        )
+    return frames, notes
 
 
 def to_model_video(
