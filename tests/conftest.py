@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -26,3 +27,115 @@ def tiny_data(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("data") / "tiny"
     generate(tiny_config(out), progress=False)
     return out
+
+
+#: Known one-step MSE (raw units) logged when a run has no evaluation of its own.
+FAKE_MSE = {
+    "vdgns": {"water": 12e-8, "snow": 5e-8, "sand": 6e-8, "elastic": 6e-8},
+    "baseline": {"water": 8e-8, "snow": 4e-8, "sand": 5e-8, "elastic": 5e-8},
+}
+
+
+#: The evaluation callbacks that make the JSON ``vdgns.compare`` reads, sized for a second.
+EVALUATION = """
+trainer:
+  callbacks:
+    - class_path: vdgns.callbacks.OneStepMSE
+      init_args: {state_stride: 60}
+    - class_path: vdgns.callbacks.Rollout
+      init_args: {steps: 4, max_trajectories: 4, n_animations: 1, gif_stride: 2}
+    - class_path: vdgns.callbacks.Figure1
+"""
+
+
+def fit_run(model: str, data: Path, root: Path, *extra: str, evaluate: bool = True) -> str:
+    """A real, very short ``vdgns.fit`` run into ``sqlite:///<root>/mlflow.db``; its id.
+
+    With ``evaluate`` the real evaluation callbacks (:data:`EVALUATION`) run at the end.
+    """
+    from vdgns import fit
+
+    config = root / "evaluation.yaml"
+    config.write_text(EVALUATION)
+    return fit.main(
+        [
+            "--model", model,
+            "--preset", "tiny",
+            *(["--config", str(config)] if evaluate else ["--evaluate", "false"]),
+            "--data.root", str(data),
+            "--mlflow.tracking_uri", f"sqlite:///{root}/mlflow.db",
+            "--checkpoint_dir", str(root / "checkpoints"),
+            "--trainer.max_epochs", "1",
+            "--trainer.limit_train_batches", "2",
+            "--trainer.limit_val_batches", "1",
+            "--trainer.limit_test_batches", "1",
+            "--trainer.log_every_n_steps", "1",
+            "--trainer.enable_progress_bar", "false",
+            "--trainer.enable_model_summary", "false",
+            *extra,
+        ]
+    )  # fmt: skip
+
+
+def ensure_evaluation(uri: str, run_id: str, model: str, scale: float = 1.0) -> None:
+    """Log ``evaluation/one_step.json`` + ``rollout.json`` (the callbacks' format) if absent."""
+    import mlflow
+    import numpy as np
+
+    from vdgns import compare
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    have = {a.path for a in client.list_artifacts(run_id, "evaluation")}
+    if compare.ONE_STEP not in have:
+        one = {"model": model}
+        for m, v in FAKE_MSE[model].items():
+            one[m] = {"mean": v * scale, "std": v / 2, "ci95": v / 10, "count": 20}
+            if model == "vdgns":
+                one[m]["encoding_variance"] = 0.1
+        client.log_text(run_id, json.dumps(one), compare.ONE_STEP)
+    if compare.ROLLOUT not in have:
+        time = (1.0 + 0.01 * np.arange(1, 31)).tolist()
+        curve = np.linspace(0.0, 0.3 if model == "vdgns" else 0.2, 30)
+        mats = {
+            m: {"mean": (curve * (k + 1)).tolist(), "std": (0.1 * curve).tolist(),
+                "ci95": (0.05 * curve).tolist(), "count": 2, "n_diverged": 0}
+            for k, m in enumerate(FAKE_MSE[model])
+        }  # fmt: skip
+        client.log_text(
+            run_id, json.dumps({"model": model, "time": time, "materials": mats}), compare.ROLLOUT
+        )
+
+
+def make_tiny_runs(tiny_data: Path, tmp_path_factory) -> dict:
+    """The session's MLflow store of tiny runs, made on first use (its index is on disk).
+
+    Experiment ``vdgns``: an old baseline run (no evaluation; known JSON with twice the MSE),
+    then a VDGNS and a baseline run evaluated by the real callbacks. Experiment ``bare``: a
+    baseline run without evaluation. Returns ``{"uri", "root", "vdgns", "baseline", "old",
+    "bare"}``.
+    """
+    root = tmp_path_factory.getbasetemp() / "tiny_runs"
+    index = root / "runs.json"
+    if index.exists():
+        return json.loads(index.read_text())
+    root.mkdir(exist_ok=True)
+    uri = f"sqlite:///{root}/mlflow.db"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)  # the experiments' artifact folders go to root/mlruns, not the repository
+        old = fit_run("baseline", tiny_data, root, evaluate=False)
+        vdgns = fit_run("vdgns", tiny_data, root)
+        baseline = fit_run("baseline", tiny_data, root)
+        bare = fit_run("baseline", tiny_data, root, "--mlflow.experiment", "bare", evaluate=False)
+    ensure_evaluation(uri, old, "baseline", scale=2.0)
+    ensure_evaluation(uri, vdgns, "vdgns")  # no-ops when the evaluation callbacks logged them
+    ensure_evaluation(uri, baseline, "baseline")
+    runs = {"uri": uri, "root": str(root), "vdgns": vdgns, "baseline": baseline, "old": old,
+            "bare": bare}  # fmt: skip
+    index.write_text(json.dumps(runs))
+    return runs
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(tiny_data, tmp_path_factory) -> dict:
+    """Real tiny ``vdgns.fit`` runs in one MLflow store, see :func:`make_tiny_runs`."""
+    return make_tiny_runs(tiny_data, tmp_path_factory)

@@ -1,8 +1,7 @@
 """``python -m vdgns.compare`` on two real tiny runs (VDGNS + baseline) in a real MLflow store.
 
-:func:`tiny_runs` - real ``vdgns.fit`` runs with the real evaluation callbacks, made once per
-test session - is shared with the simulate and notebook tests. A run without evaluation JSON
-gets a small, known one in the callbacks' format (:func:`ensure_evaluation`).
+The runs are the session fixture ``tiny_runs`` of ``conftest.py`` (real ``vdgns.fit`` runs with
+the real evaluation callbacks), shared with the simulate and notebook tests.
 """
 
 from __future__ import annotations
@@ -12,80 +11,10 @@ import math
 from pathlib import Path
 
 import mlflow
-import numpy as np
 import pytest
 
-from vdgns import compare, fit
+from vdgns import compare
 from vdgns.tracking import TrackingError
-
-#: Known one-step MSE (raw units) logged when a run has no evaluation of its own.
-FAKE_MSE = {
-    "vdgns": {"water": 12e-8, "snow": 5e-8, "sand": 6e-8, "elastic": 6e-8},
-    "baseline": {"water": 8e-8, "snow": 4e-8, "sand": 5e-8, "elastic": 5e-8},
-}
-
-
-#: The evaluation callbacks that make the JSON ``vdgns.compare`` reads, sized for a second.
-EVALUATION = """
-trainer:
-  callbacks:
-    - class_path: vdgns.callbacks.OneStepMSE
-      init_args: {state_stride: 60}
-    - class_path: vdgns.callbacks.Rollout
-      init_args: {steps: 4, max_trajectories: 4, n_animations: 1, gif_stride: 2}
-    - class_path: vdgns.callbacks.Figure1
-"""
-
-
-def fit_run(model: str, data: Path, root: Path, *extra: str, evaluate: bool = True) -> str:
-    """A real, very short ``vdgns.fit`` run into ``sqlite:///<root>/mlflow.db``; its id.
-
-    With ``evaluate`` the real evaluation callbacks (:data:`EVALUATION`) run at the end.
-    """
-    config = root / "evaluation.yaml"
-    config.write_text(EVALUATION)
-    return fit.main(
-        [
-            "--model", model,
-            "--preset", "tiny",
-            *(["--config", str(config)] if evaluate else ["--evaluate", "false"]),
-            "--data.root", str(data),
-            "--mlflow.tracking_uri", f"sqlite:///{root}/mlflow.db",
-            "--checkpoint_dir", str(root / "checkpoints"),
-            "--trainer.max_epochs", "1",
-            "--trainer.limit_train_batches", "2",
-            "--trainer.limit_val_batches", "1",
-            "--trainer.limit_test_batches", "1",
-            "--trainer.log_every_n_steps", "1",
-            "--trainer.enable_progress_bar", "false",
-            "--trainer.enable_model_summary", "false",
-            *extra,
-        ]
-    )  # fmt: skip
-
-
-def ensure_evaluation(uri: str, run_id: str, model: str, scale: float = 1.0) -> None:
-    """Log ``evaluation/one_step.json`` + ``rollout.json`` (the callbacks' format) if absent."""
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    have = {a.path for a in client.list_artifacts(run_id, "evaluation")}
-    if compare.ONE_STEP not in have:
-        one = {"model": model}
-        for m, v in FAKE_MSE[model].items():
-            one[m] = {"mean": v * scale, "std": v / 2, "ci95": v / 10, "count": 20}
-            if model == "vdgns":
-                one[m]["encoding_variance"] = 0.1
-        client.log_text(run_id, json.dumps(one), compare.ONE_STEP)
-    if compare.ROLLOUT not in have:
-        time = (1.0 + 0.01 * np.arange(1, 31)).tolist()
-        curve = np.linspace(0.0, 0.3 if model == "vdgns" else 0.2, 30)
-        mats = {
-            m: {"mean": (curve * (k + 1)).tolist(), "std": (0.1 * curve).tolist(),
-                "ci95": (0.05 * curve).tolist(), "count": 2, "n_diverged": 0}
-            for k, m in enumerate(FAKE_MSE[model])
-        }  # fmt: skip
-        client.log_text(
-            run_id, json.dumps({"model": model, "time": time, "materials": mats}), compare.ROLLOUT
-        )
 
 
 def read_one_step(uri: str, run_id: str) -> dict:
@@ -93,38 +22,9 @@ def read_one_step(uri: str, run_id: str) -> dict:
     return json.loads(Path(client.download_artifacts(run_id, compare.ONE_STEP)).read_text())
 
 
-def tiny_runs(tiny_data: Path, tmp_path_factory) -> dict:
-    """The session's MLflow store of tiny runs, made on first use (its index is on disk).
-
-    Experiment ``vdgns``: an old baseline run (no evaluation; known JSON with twice the MSE),
-    then a VDGNS and a baseline run evaluated by the real callbacks. Experiment ``bare``: a
-    baseline run without evaluation. Returns ``{"uri", "root", "vdgns", "baseline", "old",
-    "bare"}``.
-    """
-    root = tmp_path_factory.getbasetemp() / "tiny_runs"
-    index = root / "runs.json"
-    if index.exists():
-        return json.loads(index.read_text())
-    root.mkdir(exist_ok=True)
-    uri = f"sqlite:///{root}/mlflow.db"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(root)  # the experiments' artifact folders go to root/mlruns, not the repository
-        old = fit_run("baseline", tiny_data, root, evaluate=False)
-        vdgns = fit_run("vdgns", tiny_data, root)
-        baseline = fit_run("baseline", tiny_data, root)
-        bare = fit_run("baseline", tiny_data, root, "--mlflow.experiment", "bare", evaluate=False)
-    ensure_evaluation(uri, old, "baseline", scale=2.0)
-    ensure_evaluation(uri, vdgns, "vdgns")  # no-ops when the evaluation callbacks logged them
-    ensure_evaluation(uri, baseline, "baseline")
-    runs = {"uri": uri, "root": str(root), "vdgns": vdgns, "baseline": baseline, "old": old,
-            "bare": bare}  # fmt: skip
-    index.write_text(json.dumps(runs))
-    return runs
-
-
 @pytest.fixture(scope="module")
-def store(tiny_data, tmp_path_factory) -> dict:
-    return tiny_runs(tiny_data, tmp_path_factory)
+def store(tiny_runs) -> dict:
+    return tiny_runs
 
 
 def check_comparison(uri: str, run_id: str, vdgns: str, baseline: str) -> None:

@@ -13,7 +13,6 @@ import pytest
 from nbclient import NotebookClient
 
 from tests.conftest import REPO
-from tests.test_compare import tiny_runs
 from vdgns import compare
 from vdgns.plots import write_rollout_gif
 
@@ -35,9 +34,9 @@ def kernel(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def store(tiny_data, tmp_path_factory) -> str:
+def store(tiny_runs) -> str:
     """The tiny runs (evaluated, with rollout GIFs) and a comparison run; the tracking URI."""
-    runs = tiny_runs(tiny_data, tmp_path_factory)
+    runs = tiny_runs
     uri = runs["uri"]
     client = mlflow.MlflowClient(tracking_uri=uri)
     for model in ("vdgns", "baseline"):

@@ -12,7 +12,6 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.test_compare import tiny_runs
 from vdgns import simulate
 from vdgns.simulate import SimulationError, to_model_video
 
@@ -20,8 +19,8 @@ STEPS = 10  # 0.1 s: enough to see the rollout move, cheap on a CPU
 
 
 @pytest.fixture(scope="module")
-def runs(tiny_data, tmp_path_factory) -> dict:
-    return {**tiny_runs(tiny_data, tmp_path_factory), "data": tiny_data}
+def runs(tiny_data, tiny_runs) -> dict:
+    return {**tiny_runs, "data": tiny_data}
 
 
 def sim_args(runs, model: str, *extra) -> list[str]:

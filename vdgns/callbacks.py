@@ -260,10 +260,10 @@ def _sibling(trainer: Trainer, kind: type[EvaluationCallback]) -> EvaluationCall
 
 class _StateSampled(EvaluationCallback):
     """A callback over every ``state_stride``-th state of a split, paired with videos by ``seed``,
-    ``max_nodes`` particles per forward pass; ``evaluate`` is the :mod:`vdgns.evaluation`
+    ``max_nodes`` particles per forward pass; ``function`` is the :mod:`vdgns.evaluation`
     function that does the work."""
 
-    evaluate: Any
+    function: Any
 
     def __init__(
         self,
@@ -276,7 +276,7 @@ class _StateSampled(EvaluationCallback):
         self.state_stride, self.seed, self.max_nodes = state_stride, seed, max_nodes
 
     def compute(self, trainer, pl_module):
-        return self.evaluate(
+        return self.function(
             pl_module,
             trainer.datamodule,
             state_stride=self.state_stride,
@@ -296,7 +296,7 @@ class OneStepMSE(_StateSampled):
 
     key = "one_step"
 
-    evaluate = staticmethod(evaluation.one_step)
+    function = staticmethod(evaluation.one_step)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         table = result.table()
@@ -650,7 +650,7 @@ class FrictionSweep(_StateSampled):
 
     key = "friction"
 
-    evaluate = staticmethod(evaluation.friction_sweep)
+    function = staticmethod(evaluation.friction_sweep)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         for i in range(len(result.angles)):
