@@ -164,6 +164,8 @@ def test_evaluate_reruns_into_the_same_run(store, capsys):
     assert len(history) == before + 1
     assert history[-1].step == history[0].step  # logged at the run's last training step
     assert client.get_run(run_id).info.status == "FINISHED"
+    seconds = client.get_run(run_id).data.metrics  # each callback's cost, for the user to see
+    assert 0 < seconds["eval/seconds/one_step"] < 600 and "eval/seconds/rollout" in seconds
 
 
 def test_evaluate_errors(store, tmp_path, capsys, monkeypatch):

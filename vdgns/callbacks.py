@@ -230,6 +230,7 @@ class EvaluationCallback(Callback):
             self.result = self.compute(trainer, pl_module)
             if sink is not None:
                 self.write(sink, self.result, trainer, pl_module)
+                sink.metrics({f"eval/seconds/{self.key}": time.perf_counter() - t0})
         except Exception as e:  # noqa: BLE001 - report, and let the run end with its model
             what = "computing" if self.result is None else "logging"
             rank_zero_warn(f"{type(self).__name__}: {what} failed: {type(e).__name__}: {e}")
