@@ -149,11 +149,16 @@ def test_steps_are_cut_to_the_data(models, dm):
 def test_diverged_rollouts_are_counted_not_averaged(models, dm):
     wild = copy.deepcopy(models["baseline"])
     wild.acc_std.mul_(1e4)  # accelerations 1e4 times too large: particles fly out of the box
-    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1)
+    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, escape=0.5)
     assert res.diverged.all()
     assert not np.isfinite(res.curves).all(axis=1).any()
     for s in res.summary.values():
         assert s["count"] == 0 and s["n_diverged"] == 2 and np.isnan(s["mean"]).all()
+    # by default (as the paper) a rollout that drifts out of the box is still averaged
+    drift = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1)
+    assert not drift.diverged.any() and np.isfinite(drift.curves).all()
+    assert drift.curves[:, -1].min() > 1.0  # far out of the unit box, and it shows
+    assert sum(s["count"] for s in drift.summary.values()) == drift.curves.shape[0]
     # a finite rollout above max_error counts as diverged too
     calm = evaluation.rollouts(models["baseline"], dm, steps=20, frame_stride=5, max_error=0.0)
     assert sum(s["n_diverged"] for s in calm.summary.values()) == calm.curves.shape[0]

@@ -333,6 +333,9 @@ class Rollout(EvaluationCallback):
         gif_stride: every n-th frame in the GIF (5: real time at 20 fps).
         band: band of the figure, "std" or "ci95".
         max_error: a rollout with W1 above this also counts as diverged (None: no limit).
+        escape: a rollout whose particles leave the box by more than this (box units) counts as
+            diverged and stops (None: as the paper, every rollout is averaged however far it
+            drifts; non-finite or collapsed ones always stop).
         seed: seed of the video choice.
     """
 
@@ -348,10 +351,12 @@ class Rollout(EvaluationCallback):
         gif_stride: int = 5,
         band: str = "std",
         max_error: float | None = None,
+        escape: float | None = None,
         seed: int = 0,
         every_n_epochs: int | None = None,
     ) -> None:
         super().__init__(every_n_epochs)
+        self.escape = escape
         if band not in ("std", "ci95"):
             raise ValueError(f"band={band!r}: choose 'std' or 'ci95'")
         self.start, self.steps, self.max_trajectories = start, steps, max_trajectories
@@ -373,6 +378,7 @@ class Rollout(EvaluationCallback):
             frame_stride=self.frame_stride,
             keep=self.n_animations,
             max_error=self.max_error,
+            escape=self.escape,
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:

@@ -434,7 +434,7 @@ def rollouts(
     frame_stride: int = 1,
     keep: int = 4,
     max_error: float | None = None,
-    escape: float = 0.5,
+    escape: float | None = None,
 ) -> RolloutResult:
     """Roll every test trajectory out from frame ``start`` (1 s) for ``steps`` frames (to 4 s).
 
@@ -442,8 +442,10 @@ def rollouts(
     trajectory of the same material (seeded) or the one-hot class. All trajectories are rolled
     out in one batched :func:`vdgns.rollout.rollout`. ``steps`` is cut to the frames the data
     holds (400 frames: 299 steps, to t = 3.99 s). W1 is evaluated every ``frame_stride``-th
-    frame and at the last one. A rollout that diverges (leaves the box by ``escape``,
-    non-finite, or W1 above ``max_error``) is counted in ``n_diverged``, not averaged.
+    frame and at the last one. A rollout that diverges (non-finite, its graph collapsing, leaving
+    the box by more than ``escape`` or W1 above ``max_error``; both None by default, as the
+    paper, which averages every rollout however far it drifts) is counted in ``n_diverged``, not
+    averaged.
 
     Args:
         max_trajectories: at most this many trajectories, balanced over materials (None: all).

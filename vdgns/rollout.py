@@ -20,7 +20,7 @@ def rollout(
     batch: Tensor,
     encoding: Tensor,
     n_steps: int,
-    escape: float = 0.5,
+    escape: float | None = 0.5,
     max_neighbours: int = 400,
 ) -> tuple[Tensor, Tensor]:
     """Roll ``n_steps`` frames forward from the (N, C + 1, 2) ``window`` of S states.
@@ -31,8 +31,8 @@ def rollout(
         batch: (N,) state index of every particle.
         encoding: (S, P) physical encoding of every state.
         n_steps: frames to predict.
-        escape: a state whose particles leave the box by more than this (box units) or become
-            non-finite is diverged.
+        escape: a state whose particles leave the box by more than this (box units) is diverged
+            (None: never; a state whose positions become non-finite always is).
         max_neighbours: a state whose particles have more neighbours than this on average has
             collapsed (its graph grows towards N^2 edges) and is diverged too.
 
@@ -47,7 +47,8 @@ def rollout(
     out = torch.full(
         (n_steps, window.shape[0], 2), float("nan"), dtype=window.dtype, device=window.device
     )
-    lo, hi = stats.bounds[:, 0] - escape, stats.bounds[:, 1] + escape
+    reach = float("inf") if escape is None else escape
+    lo, hi = stats.bounds[:, 0] - reach, stats.bounds[:, 1] + reach
     window = window.clone()  # advanced in place below; the caller keeps its own
     alive = torch.arange(window.shape[0], device=window.device)  # nodes still simulated
     for step in range(n_steps):
