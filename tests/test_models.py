@@ -379,3 +379,19 @@ def test_semi_implicit_euler_reproduces_trajectory() -> None:
     # Constant acceleration from rest: v' = a, x' = x + a (dt = 1 frame).
     next_x, next_v = semi_implicit_euler(torch.zeros(1, 2), torch.zeros(1, 2), torch.ones(1, 2))
     assert next_x.tolist() == [[1.0, 1.0]] and next_v.tolist() == [[1.0, 1.0]]
+
+
+def test_video_pixel_offset_is_folded_into_the_first_bias() -> None:
+    """``pixel_offset`` = the frame MLP on ``pixels / 255 - offset``, uint8 or float input."""
+    torch.manual_seed(0)
+    video = torch.randint(0, 256, (2, 3, 8, 8, 3), dtype=torch.uint8)
+    plain = VideoEncoder(image_size=8, frame_layers=(6, 5), lstm_input=4, lstm_hidden=3)
+    shifted = VideoEncoder(
+        image_size=8, frame_layers=(6, 5), lstm_input=4, lstm_hidden=3, pixel_offset=0.5
+    )
+    shifted.load_state_dict(plain.state_dict())  # same parameters, no new ones
+    x = video.float() / 255
+    torch.testing.assert_close(shifted(video), plain(x - 0.5), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(shifted(x), plain(x - 0.5), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(plain(video), plain(x), atol=1e-6, rtol=1e-5)
+    assert not torch.allclose(shifted(video), plain(video))

@@ -42,6 +42,8 @@ class VideoEncoder(nn.Module):
         lstm_hidden: LSTM hidden state size (32).
         encoding_dim: size of ``P`` (4).
         activation: activation of the frame MLP (``"tanh"``).
+        pixel_offset: subtracted from the [0, 1] pixel values (0.5 centres them); folded into
+            the first layer's bias, so it costs nothing.
 
     Shapes:
         ``video`` ``(B, F, H, W, C)``: float in ``[0, 1]``, or ``uint8`` (then divided by 255
@@ -57,8 +59,10 @@ class VideoEncoder(nn.Module):
         lstm_hidden: int = 32,
         encoding_dim: int = 4,
         activation: str = "tanh",
+        pixel_offset: float = 0.0,
     ) -> None:
         super().__init__()
+        self.pixel_offset = float(pixel_offset)
         if not frame_layers:
             raise ValueError("frame_layers needs at least one layer size, e.g. (256, 192, 192)")
         height, width = (image_size, image_size) if isinstance(image_size, int) else image_size
@@ -103,7 +107,10 @@ class VideoEncoder(nn.Module):
         first = self.frame_encoder.linears[0]
         # uint8: the 1/255 goes into the first product (alpha), not a pass over every pixel.
         scale = 1.0 / 255.0 if video.dtype == torch.uint8 else 1.0
-        hidden = torch.addmm(first.bias, pixels, first.weight.t(), alpha=scale)
+        bias = first.bias
+        if self.pixel_offset:  # W (x - o) + b = W x + (b - o * sum_j W_ij)
+            bias = bias - self.pixel_offset * first.weight.sum(1)
+        hidden = torch.addmm(bias, pixels, first.weight.t(), alpha=scale)
         encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
         sequence = self.projection(encoded).reshape(batch, frames, -1)  # (B, F, 32)
         outputs, _ = self.lstm(sequence)  # (B, F, hidden)
