@@ -52,9 +52,10 @@ class VideoEncoderConfig:
         frame_layers: per-frame MLP widths after flattening 64x64x3 (256, 192, 192), tanh.
         lstm_input: linear projection of each frame code before the LSTM (32).
         lstm_hidden: LSTM hidden size (32).
-        pixel_offset: the frames enter as ``pixels / 255 - pixel_offset``; 0 (default, the
-            authors': values in [0, 1]) or 0.5 (centred, which keeps Adam from moving all weights
-            of the 12288-input layer together).
+        pixel_offset: the frames enter as ``pixels / 255 - pixel_offset``: 0.5 in
+            ``conf/model/vdgns.yaml`` (centred, which keeps Adam from moving all weights of the
+            12288-input layer together and the encoder from collapsing to one P); 0, the class
+            default, is the authors' [0, 1] and what checkpoints made before the option load with.
     """
 
     frame_layers: list[int] = field(default_factory=lambda: [256, 192, 192])

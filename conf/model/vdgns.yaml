@@ -12,7 +12,7 @@ model:
     frame_layers: [256, 192, 192]
     lstm_input: 32
     lstm_hidden: 32
-    pixel_offset: 0.0         # frames enter as pixels / 255 - offset (0.5: centred)
+    pixel_offset: 0.5         # frames enter as pixels / 255 - 0.5: centred, else the encoder collapses (README)
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
   lr: 1.0e-4
