@@ -356,7 +356,6 @@ class Rollout(EvaluationCallback):
         every_n_epochs: int | None = None,
     ) -> None:
         super().__init__(every_n_epochs)
-        self.escape = escape
         if band not in ("std", "ci95"):
             raise ValueError(f"band={band!r}: choose 'std' or 'ci95'")
         self.start, self.steps, self.max_trajectories = start, steps, max_trajectories
@@ -365,7 +364,7 @@ class Rollout(EvaluationCallback):
             n_animations,
             gif_stride,
         )
-        self.band, self.max_error, self.seed = band, max_error, seed
+        self.band, self.max_error, self.escape, self.seed = band, max_error, escape, seed
 
     def compute(self, trainer, pl_module) -> evaluation.RolloutResult:
         return evaluation.rollouts(

@@ -91,11 +91,17 @@ class InteractionNetwork(MessagePassing):
         (its backward is ``index_add_``; advanced indexing's ``index_put_`` is ~3x slower on CPU).
         """
         first = self.edge_mlp.linears[0]
-        w, lat = first.weight, self.latent
-        h = F.linear(edge_attr, w[:, :lat])
-        h = h + F.linear(x, w[:, lat : 2 * lat], first.bias).index_select(0, edge_index[0])
-        h = h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
+        h = self._first_layer(x, edge_index, edge_attr, first.weight[:, : self.latent], first.bias)
         return self.edge_mlp.layers[1:](h)
+
+    def _first_layer(
+        self, x: Tensor, edge_index: Tensor, edge_in: Tensor, edge_weight: Tensor, bias: Tensor
+    ) -> Tensor:
+        """``edge_in @ edge_weight.T + (W_s x + bias)[senders] + (W_r x)[receivers]``, (E, H)."""
+        w, lat = self.edge_mlp.linears[0].weight, self.latent
+        sender = F.linear(x, w[:, lat : 2 * lat], bias).index_select(0, edge_index[0])
+        h = torch.addmm(sender, edge_in, edge_weight.t())
+        return h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
 
     def forward_factored(
         self,
@@ -128,11 +134,8 @@ class InteractionNetwork(MessagePassing):
             ``(node latents, hidden, weight, bias)`` of the block's output, in the same form.
         """
         first, last = self.edge_mlp.linears[0], self.edge_mlp.linears[-1]
-        w, lat = first.weight, self.latent
-        w_e = w[:, :lat]
-        sender = F.linear(x, w[:, lat : 2 * lat], F.linear(bias, w_e, first.bias))
-        h = torch.addmm(sender.index_select(0, edge_index[0]), hidden, (w_e @ weight).t())
-        h = h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
+        w_e = first.weight[:, : self.latent]
+        h = self._first_layer(x, edge_index, hidden, w_e @ weight, F.linear(bias, w_e, first.bias))
         h = self.edge_mlp.layers[1:-1](h)
         summed = self.propagate(edge_index, message_in=h, size=(x.size(0), x.size(0)))
         aggregated = F.linear(summed, last.weight) + degree * last.bias
