@@ -89,7 +89,8 @@ def test_sigkill_and_resume_same_run(tiny_data, tmp_path):
     (run,) = client.search_runs([client.get_experiment_by_name("vdgns").experiment_id])
     assert run.info.status == "RUNNING"  # killed: never finalised
     before = {m.step for m in client.get_metric_history(run.info.run_id, "train/loss")}
-    assert before and max(before) >= killed_at
+    # a checkpoint at global_step n follows batches 0 .. n-1, whose losses are logged at steps 0 .. n-1
+    assert before and max(before) >= killed_at - 1
 
     out = run_fit(cmd + ["--resume", "last"], tmp_path)
     runs = client.search_runs([run.info.experiment_id])
