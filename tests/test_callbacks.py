@@ -40,6 +40,9 @@ FAST = [
     },
     {"class_path": "vdgns.callbacks.LatentSpace", "init_args": {"grid_size": 20}},
     {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [5, 20, 80]}},
+    # the same two on the training videos: logged beside the test ones, not in their place
+    {"class_path": "vdgns.callbacks.LatentSpace", "init_args": {"grid_size": 20, "split": "train"}},
+    {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [80], "split": "train"}},
     {"class_path": "vdgns.callbacks.Linearity", "init_args": {"n_interp": 3, "n_states": 1}},
     {"class_path": "vdgns.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
 ]
@@ -99,6 +102,10 @@ def test_fit_logs_every_result(model, store, tmp_path):
     assert expect <= arts, expect - arts
     if video:
         assert "evaluation/friction_latent.png" in arts
+        assert {"evaluation/latent_train.json", "evaluation/silhouette_train.png"} <= arts
+        train = load_json(client, run_id, "evaluation/latent_train.json", tmp_path)
+        test = load_json(client, run_id, "evaluation/latent.json", tmp_path)
+        assert len(train["trajectories"]) == 12 and len(test["trajectories"]) == 8  # tiny splits
     else:
         assert not any(f"evaluation/{k}." in a for k in VIDEO_ONLY for a in arts)
     gifs = sorted(a for a in arts if a.startswith("evaluation/rollouts/") and a.endswith(".gif"))
@@ -124,6 +131,7 @@ def test_fit_logs_every_result(model, store, tmp_path):
     assert len(steps("eval/one_step_mse/water")) == 2  # every_n_epochs=1: validation and test
     if video:
         assert sorted(steps("eval/silhouette")) == [5, 20, 80]  # step = frames
+        assert steps("eval/silhouette_train") == [80]
     noise = client.get_metric_history(run_id, "eval/noise_increase/water")
     assert noise[0].value == 0.0
 
@@ -216,6 +224,8 @@ def test_preset_callbacks():
     assert lists[0] == lists[1] and len(lists[0]) == 3
     with pytest.raises(fit.UsageError, match="--preset 'huge' is not known"):
         callbacks.default_callbacks("huge")
+    with pytest.raises(ValueError, match=r"split='sweep': choose one of \('test', 'train'\)"):
+        callbacks.Silhouette(split="sweep")
 
 
 def test_a_failing_result_does_not_stop_the_others(tiny_data):

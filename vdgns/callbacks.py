@@ -81,6 +81,9 @@ from lightning.pytorch.utilities import rank_zero_warn
 from vdgns import evaluation, metrics, plots
 from vdgns.evaluation import MAX_NODES, NOISE_LEVELS, VIDEO_LENGTHS
 
+#: Splits whose videos the latent-space callbacks can encode (the sweep holds one material).
+VIDEO_SPLITS = ("test", "train")
+
 __all__ = [
     "EvaluationCallback",
     "Figure1",
@@ -256,7 +259,18 @@ class EvaluationCallback(Callback):
 
 
 def _sibling(trainer: Trainer, kind: type[EvaluationCallback]) -> EvaluationCallback | None:
-    return next((cb for cb in trainer.callbacks if isinstance(cb, kind)), None)
+    """The ``kind`` callback of the trainer; of several, the one on the test split (the paper's)."""
+    found = [cb for cb in trainer.callbacks if isinstance(cb, kind)]
+    return next((cb for cb in found if getattr(cb, "split", "test") == "test"), None) or next(
+        iter(found), None
+    )
+
+
+def _split_suffix(split: str) -> tuple[str, str]:
+    """``(split, suffix)`` of a video-split option: no suffix for the paper's test split."""
+    if split not in VIDEO_SPLITS:
+        raise ValueError(f"split={split!r}: choose one of {VIDEO_SPLITS}")
+    return split, "" if split == "test" else f"_{split}"
 
 
 class _StateSampled(EvaluationCallback):
@@ -488,31 +502,43 @@ class LatentSpace(EvaluationCallback):
     Args:
         quantile: probability mass inside the thick contour.
         grid_size: KDE grid points per axis.
+        split: whose videos: ``test`` (the paper's); ``train`` shows what the encoder learned
+            on the videos it saw (its artifacts and metrics then end in ``_train``).
     """
 
     key = "latent"
     video_only = True
 
     def __init__(
-        self, quantile: float = 0.85, grid_size: int = 100, every_n_epochs: int | None = None
+        self,
+        quantile: float = 0.85,
+        grid_size: int = 100,
+        every_n_epochs: int | None = None,
+        split: str = "test",
     ) -> None:
         super().__init__(every_n_epochs)
         self.quantile, self.grid_size = quantile, grid_size
+        self.split, self.suffix = _split_suffix(split)
+        self.key = f"{type(self).key}{self.suffix}"
 
     def compute(self, trainer, pl_module) -> evaluation.LatentResult:
         return evaluation.latent_space(
-            pl_module, trainer.datamodule, quantile=self.quantile, grid_size=self.grid_size
+            pl_module,
+            trainer.datamodule,
+            split=self.split,
+            quantile=self.quantile,
+            grid_size=self.grid_size,
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:
         ev = result.pca.explained_variance_ratio_
         sink.metrics(
             {
-                "eval/latent_explained_variance/pc1": ev[0],
-                "eval/latent_explained_variance/pc2": ev[1],
+                f"eval/latent_explained_variance{self.suffix}/pc1": ev[0],
+                f"eval/latent_explained_variance{self.suffix}/pc2": ev[1],
             }
         )
-        sink.figure(plots.plot_latent_kde(**self.panel(result, trainer)), "latent")
+        sink.figure(plots.plot_latent_kde(**self.panel(result, trainer)), self.key)
         sink.json(
             {
                 "model": result.model,
@@ -543,24 +569,32 @@ class Silhouette(EvaluationCallback):
 
     Args:
         lengths: video lengths in frames (20 fps: 0.25 s to 4 s); longer than stored are skipped.
+        split: whose videos: ``test`` (the paper's) or ``train`` (metric ``eval/silhouette_train``).
     """
 
     key = "silhouette"
     video_only = True
 
     def __init__(
-        self, lengths: Sequence[int] = VIDEO_LENGTHS, every_n_epochs: int | None = None
+        self,
+        lengths: Sequence[int] = VIDEO_LENGTHS,
+        every_n_epochs: int | None = None,
+        split: str = "test",
     ) -> None:
         super().__init__(every_n_epochs)
         self.lengths = tuple(int(x) for x in lengths)
+        self.split, self.suffix = _split_suffix(split)
+        self.key = f"{type(self).key}{self.suffix}"
 
     def compute(self, trainer, pl_module) -> evaluation.SilhouetteResult:
-        return evaluation.silhouette_vs_length(pl_module, trainer.datamodule, self.lengths)
+        return evaluation.silhouette_vs_length(
+            pl_module, trainer.datamodule, self.lengths, split=self.split
+        )
 
     def write(self, sink, result, trainer, pl_module) -> None:
         for frames, score in result.scores.items():
-            sink.metrics({"eval/silhouette": score}, step=frames)
-        sink.figure(plots.plot_silhouette(result.scores, fps=result.fps), "silhouette")
+            sink.metrics({f"eval/silhouette{self.suffix}": score}, step=frames)
+        sink.figure(plots.plot_silhouette(result.scores, fps=result.fps), self.key)
         frames = list(result.scores)
         sink.json(
             {
