@@ -1,0 +1,262 @@
+"""``python -m vdgns.probe [--data.root data/paper] [--steps 3000] [...]``
+
+Can the video encoder tell the materials apart at all? VDGNS learns P only through the one-step
+loss of the GNS; this probe gives the same encoder (``conf/model/vdgns.yaml``'s
+``video_encoder``, or any size on the command line) the strongest signal there is: the material
+label itself, with cross-entropy through a linear layer on P. What it reaches on the test videos
+bounds what VDGNS can learn from the same videos; the gap between training and test accuracy
+says whether the data set has enough videos for the encoder to generalise.
+
+Logs a run (tag ``kind=probe``) to MLflow: accuracy and silhouette of P on both splits every
+``--eval-every`` steps (``probe/*``), and the final confusion matrix (``probe/confusion.md``,
+``probe/probe.json``). Examples::
+
+    python -m vdgns.probe                                       # the paper data, 3000 steps
+    python -m vdgns.probe --data.root data/tiny --steps 20 --eval-every 10
+    python -m vdgns.probe --video_encoder.pixel_offset 0 --lr 1e-5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import h5py
+import mlflow
+import numpy as np
+import torch
+import torch.nn.functional as F
+import yaml
+from sklearn.metrics import confusion_matrix, silhouette_score
+
+from vdgns import schema, tracking
+from vdgns.data import DataError, resolve_root
+from vdgns.errors import UsageError, run_main
+from vdgns.models.video import VideoEncoder
+from vdgns.modules import VideoEncoderConfig
+from vdgns.schema import MATERIALS
+
+CONF = Path(__file__).resolve().parent.parent / "conf" / "model" / "vdgns.yaml"
+
+
+def load_videos(
+    root: Path, split: str, frames: int | None = None
+) -> tuple[torch.Tensor, np.ndarray]:
+    """All videos of a split as one ``(K, F, H, W, C)`` uint8 tensor and their material indices."""
+    path = schema.split_path(root, split)
+    if not path.exists():
+        raise DataError(f"{path} is missing: {schema.REGENERATE}")
+    schema.validate(path)
+    with h5py.File(path, "r") as f:
+        names = sorted(f)
+        videos = np.stack([f[k]["video"][:frames] for k in names])
+        labels = np.array([int(f[k].attrs["material_index"]) for k in names])
+    return torch.from_numpy(videos), labels
+
+
+def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarray:
+    """Six numbers per trajectory from its true particle positions: the final extent in x and y,
+    their ratio, and the mean speed, mean |acceleration| and late mean speed after ``first_frame``."""
+    with h5py.File(schema.split_path(root, split), "r") as f:
+        rows = []
+        for k in sorted(f):
+            p = f[k]["position"][:]
+            v = np.diff(p[first_frame:], axis=0)
+            w, h = np.ptp(p[-1, :, 0]), np.ptp(p[-1, :, 1])
+            late = np.abs(v[-len(v) // 3 :]).mean()
+            rows.append(
+                [w, h, h / max(w, 1e-6), np.abs(v).mean(), np.abs(np.diff(v, axis=0)).mean(), late]
+            )
+    return np.array(rows)
+
+
+def motion_reference(
+    root: Path, train_y: np.ndarray, test_y: np.ndarray, first_frame: int = 100
+) -> float:
+    """Test accuracy of a logistic regression on :func:`motion_features`: how far the materials
+    can be told apart from the motion the videos show, without any pixels."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
+    clf.fit(motion_features(root, "train", first_frame), train_y)
+    return float(clf.score(motion_features(root, "test", first_frame), test_y))
+
+
+def encoder_config(overrides: dict) -> VideoEncoderConfig:
+    """``conf/model/vdgns.yaml``'s video encoder with ``overrides`` (None values left out)."""
+    base = yaml.safe_load(CONF.read_text())["model"]["video_encoder"]
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    return VideoEncoderConfig(**base)
+
+
+def _int_list(text: str) -> list[int]:
+    return [int(x) for x in text.split(",")]
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m vdgns.probe",
+        description=__doc__.split("\n\n")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--data.root", dest="root", default="data/paper", help="data set folder")
+    p.add_argument("--steps", type=int, default=3000, help="optimiser steps")
+    p.add_argument("--batch-size", type=int, default=8, help="videos per step (the paper's 8)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (VDGNS's 1e-4)")
+    p.add_argument("--eval-every", type=int, default=500, help="steps between evaluations")
+    p.add_argument("--video-frames", type=int, default=None, help="first frames of each video")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--experiment", default="vdgns-probe", help="MLflow experiment")
+    p.add_argument(
+        "--tracking-uri", default=None, help="MLflow store (default: sqlite:///mlflow.db)"
+    )
+    p.add_argument("--run-name", default=None)
+    for f in fields(VideoEncoderConfig):
+        layers = f.name == "frame_layers"
+        p.add_argument(
+            f"--video_encoder.{f.name}",
+            dest=f"ve_{f.name}",
+            type=_int_list if layers else float if f.name == "pixel_offset" else int,
+            default=None,
+            help=f"video encoder {f.name}{' as 256,192,192' if layers else ''}"
+            " (default: conf/model/vdgns.yaml)",
+        )
+    a = p.parse_args(argv)
+    for name in ("steps", "batch_size", "eval_every"):
+        if getattr(a, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    return a
+
+
+def evaluate(encoder, head, videos: torch.Tensor, labels: np.ndarray, chunk: int = 40) -> dict:
+    """Accuracy, silhouette of P and the predicted classes of every video."""
+    with torch.no_grad():
+        p = torch.cat([encoder(videos[i : i + chunk]) for i in range(0, len(videos), chunk)])
+        pred = head(p).argmax(1).numpy()
+    enc = p.double().numpy()
+    separable = len(set(labels)) > 1 and enc.std() > 0
+    sil = float(silhouette_score(enc, labels)) if separable else float("nan")
+    return {"accuracy": float((pred == labels).mean()), "silhouette": sil, "pred": pred}
+
+
+def confusion_markdown(labels: np.ndarray, pred: np.ndarray) -> tuple[str, list[list[int]]]:
+    present = sorted(set(labels) | set(pred))
+    cm = confusion_matrix(labels, pred, labels=present)
+    names = [MATERIALS[i] for i in present]
+    lines = ["| true \\ predicted | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    lines += [f"| {n} | " + " | ".join(str(v) for v in row) + " |" for n, row in zip(names, cm)]
+    return "\n".join(lines) + "\n", cm.tolist()
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(sys.argv[1:] if argv is None else argv)
+    root = resolve_root(a.root)
+    meta = schema.load_metadata(root)
+    train_v, train_y = load_videos(root, "train", a.video_frames)
+    test_v, test_y = load_videos(root, "test", a.video_frames)
+    ve = encoder_config({f.name: getattr(a, f"ve_{f.name}") for f in fields(VideoEncoderConfig)})
+    torch.manual_seed(a.seed)
+    n_classes = len(MATERIALS)
+    size, channels = tuple(train_v.shape[2:4]), int(train_v.shape[4])
+    encoder = VideoEncoder(image_size=size, channels=channels, **asdict(ve))
+    head = torch.nn.Linear(encoder.encoding_dim, n_classes)
+    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=a.lr)
+    gen = torch.Generator().manual_seed(a.seed)
+    y = torch.from_numpy(train_y)
+
+    uri = tracking.resolve_tracking_uri(a.tracking_uri)
+    tracking.prepare_store(uri)
+    mlflow.set_tracking_uri(uri)
+    mlflow.set_experiment(a.experiment)
+    from vdgns.version import code_version
+
+    name = a.run_name or f"probe-{meta.get('name', root.name)}-s{a.seed}"
+    history = []
+    with mlflow.start_run(run_name=name) as run:
+        mlflow.set_tags(
+            {
+                "kind": "probe",
+                "model": "probe",
+                "dataset": str(root),
+                "dataset_hash": str(meta.get("dataset_hash")),
+                "code_version": code_version(),
+                "seed": str(a.seed),
+            }
+        )
+        params = {k: v for k, v in vars(a).items() if not k.startswith("ve_")}
+        mlflow.log_params({**params, **{f"video_encoder.{k}": v for k, v in asdict(ve).items()}})
+        t0 = time.perf_counter()
+        for step in range(a.steps + 1):
+            if step % a.eval_every == 0 or step == a.steps:
+                encoder.eval()
+                tr = evaluate(encoder, head, train_v, train_y)
+                te = evaluate(encoder, head, test_v, test_y)
+                encoder.train()
+                row = {
+                    "step": step,
+                    "train_accuracy": tr["accuracy"],
+                    "test_accuracy": te["accuracy"],
+                    "train_silhouette": tr["silhouette"],
+                    "test_silhouette": te["silhouette"],
+                    "seconds": time.perf_counter() - t0,
+                }
+                history.append(row)
+                logged = {f"probe/{k}": v for k, v in row.items() if k != "step"}
+                mlflow.log_metrics(logged, step=step)
+                print(
+                    f"step {step:>6}  accuracy train {tr['accuracy']:.2f} test {te['accuracy']:.2f}"
+                    f"  silhouette train {tr['silhouette']:+.2f} test {te['silhouette']:+.2f}"
+                    f"  ({row['seconds']:.0f} s)",
+                    flush=True,
+                )
+            if step == a.steps:
+                break
+            i = torch.randint(0, len(train_v), (a.batch_size,), generator=gen)
+            loss = F.cross_entropy(head(encoder(train_v[i])), y[i])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"the probe's loss is {loss.item()} at step {step}: lower --lr")
+        table, cm = confusion_markdown(test_y, te["pred"])
+        chance = float(np.bincount(test_y).max() / len(test_y))
+        motion = motion_reference(root, train_y, test_y, int(meta.get("first_frame", 100)))
+        mlflow.log_metric("probe/motion_reference_accuracy", motion)
+        result = {
+            "run_id": run.info.run_id,
+            "chance": chance,
+            "motion_reference_accuracy": motion,
+            "history": history,
+            "test_confusion": cm,
+            "materials": [MATERIALS[i] for i in sorted(set(test_y) | set(te["pred"]))],
+        }
+        with tempfile.TemporaryDirectory() as tmp:
+            md = Path(tmp) / "confusion.md"
+            md.write_text(
+                f"# Material probe, test videos, step {a.steps}\n\naccuracy {te['accuracy']:.3f}"
+                f" (chance {chance:.3f}; a logistic regression on six motion features of the"
+                f" true trajectories: {motion:.3f})\n\n{table}"
+            )
+            (Path(tmp) / "probe.json").write_text(json.dumps(result, indent=1))
+            mlflow.log_artifacts(tmp, "probe")
+    print(
+        f"\ntest videos, step {a.steps} (chance {chance:.2f}; from the true motion: {motion:.2f}):"
+    )
+    print(table)
+    print(f"run {run.info.run_id} in {uri}; open it with: {tracking.ui_command(uri)}")
+    return result
+
+
+def cli_main() -> int:
+    return run_main(main)
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())
