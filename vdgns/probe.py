@@ -132,6 +132,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     for name in ("steps", "batch_size", "eval_every"):
         if getattr(a, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    if a.video_frames is not None and a.video_frames < 1:
+        raise UsageError(
+            f"--video-frames must be >= 1 (or left out: every frame), got {a.video_frames}"
+        )
     return a
 
 
