@@ -102,7 +102,7 @@ def _device(model) -> torch.device:
     return next(model.parameters()).device
 
 
-def _read_videos(ds: StateDataset, trajectories: Sequence[int], frames: int | None) -> np.ndarray:
+def read_videos(ds: StateDataset, trajectories: Sequence[int], frames: int | None) -> np.ndarray:
     """(K, F, 64, 64, 3) uint8 videos; ``frames=None`` takes the data module's ``video_frames``."""
     if frames is None:
         return np.stack([ds.read_video(k) for k in trajectories])
@@ -127,7 +127,7 @@ def encode_videos(model, ds: StateDataset, frames: int | None = None) -> np.ndar
     """
     _require_video(model, "encode_videos")
     with evaluating(model):
-        return _encode(model, _read_videos(ds, range(ds.n_traj), frames)).cpu().double().numpy()
+        return _encode(model, read_videos(ds, range(ds.n_traj), frames)).cpu().double().numpy()
 
 
 def _sample(
@@ -222,7 +222,7 @@ def _video_table(model, ds: StateDataset) -> Tensor | None:
     """(K, P) encodings of every trajectory's video on the device (VDGNS), else None."""
     if not uses_video(model):
         return None
-    return _encode(model, _read_videos(ds, range(ds.n_traj), None))
+    return _encode(model, read_videos(ds, range(ds.n_traj), None))
 
 
 def _others_of_class(classes: np.ndarray, k: int) -> np.ndarray:
@@ -471,7 +471,7 @@ def rollouts(
     device = _device(model)
     with evaluating(model):
         if uses_video(model):
-            encoding = _encode(model, _read_videos(ds, videos, None))
+            encoding = _encode(model, read_videos(ds, videos, None))
         else:
             encoding = model.one_hot(material.to(device))
         pred, diverged = rollout(
@@ -602,7 +602,7 @@ def silhouette_vs_length(
     if not keep:
         raise ValueError(f"no video length in {list(lengths)} fits videos of {n_video} frames")
     with evaluating(model):
-        videos = _read_videos(ds, range(ds.n_traj), max(keep))
+        videos = read_videos(ds, range(ds.n_traj), max(keep))
         by_length = {L: _encode(model, videos[:, :L]).cpu().double().numpy() for L in keep}
     fps = float(dm.metadata.get("video", {}).get("fps", 20.0))
     scores = metrics.silhouette_by_length(by_length, ds.material_index)

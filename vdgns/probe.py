@@ -32,11 +32,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import yaml
-from sklearn.metrics import confusion_matrix, silhouette_score
+from sklearn.metrics import confusion_matrix
 
-from vdgns import schema, tracking
-from vdgns.data import DataError, resolve_root
+from vdgns import metrics, schema, tracking
+from vdgns.data import DataError, StateDataset, resolve_root
 from vdgns.errors import UsageError, run_main
+from vdgns.evaluation import read_videos
 from vdgns.models.video import VideoEncoder
 from vdgns.modules import VideoEncoderConfig
 from vdgns.schema import MATERIALS
@@ -47,16 +48,13 @@ CONF = Path(__file__).resolve().parent.parent / "conf" / "model" / "vdgns.yaml"
 def load_videos(
     root: Path, split: str, frames: int | None = None
 ) -> tuple[torch.Tensor, np.ndarray]:
-    """All videos of a split as one ``(K, F, H, W, C)`` uint8 tensor and their material indices."""
+    """All videos of a split as one ``(K, F, H, W, C)`` uint8 tensor and their material indices
+    (read and checked as training reads them: :class:`vdgns.data.StateDataset`)."""
     path = schema.split_path(root, split)
     if not path.exists():
         raise DataError(f"{path} is missing: {schema.REGENERATE}")
-    schema.validate(path)
-    with h5py.File(path, "r") as f:
-        names = sorted(f)
-        videos = np.stack([f[k]["video"][:frames] for k in names])
-        labels = np.array([int(f[k].attrs["material_index"]) for k in names])
-    return torch.from_numpy(videos), labels
+    ds = StateDataset(path, video_frames=frames)
+    return torch.from_numpy(read_videos(ds, range(ds.n_traj), None)), ds.material_index
 
 
 def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarray:
@@ -64,7 +62,7 @@ def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarra
     their ratio, and the mean speed, mean |acceleration| and late mean speed after ``first_frame``."""
     with h5py.File(schema.split_path(root, split), "r") as f:
         rows = []
-        for k in sorted(f):
+        for k in schema.validate(schema.split_path(root, split)).names:
             p = f[k]["position"][:]
             v = np.diff(p[first_frame:], axis=0)
             w, h = np.ptp(p[-1, :, 0]), np.ptp(p[-1, :, 1])
@@ -145,8 +143,7 @@ def evaluate(encoder, head, videos: torch.Tensor, labels: np.ndarray, chunk: int
         p = torch.cat([encoder(videos[i : i + chunk]) for i in range(0, len(videos), chunk)])
         pred = head(p).argmax(1).numpy()
     enc = p.double().numpy()
-    separable = len(set(labels)) > 1 and enc.std() > 0
-    sil = float(silhouette_score(enc, labels)) if separable else float("nan")
+    sil = metrics.silhouette(enc, labels) if enc.std() > 0 else float("nan")
     return {"accuracy": float((pred == labels).mean()), "silhouette": sil, "pred": pred}
 
 
