@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from vdgns.models import GNS, MLP, InteractionNetwork, VideoEncoder, semi_implicit_euler
+from vdgns.models.sparse import edge_first_layer, edge_plan, scatter_sum
 
 
 def _sizes(mlp: MLP) -> list[tuple[int, int]]:
@@ -395,3 +396,69 @@ def test_video_pixel_offset_is_folded_into_the_first_bias() -> None:
     torch.testing.assert_close(shifted(x), plain(x - 0.5), atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(plain(video), plain(x), atol=1e-6, rtol=1e-5)
     assert not torch.allclose(shifted(video), plain(video))
+
+
+# --- Message passing through CSR products (vdgns.models.sparse) ------------------------------
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_csr_first_layer_and_scatter_equal_plain_ops(seed: int) -> None:
+    """Unsorted senders and receivers, self-loops, nodes without edges: the CSR products give
+    the plain gather/index_add numbers, gradients included (float64)."""
+    x, edge_index, _ = _graph(n=9, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    n, e = x.shape[0], edge_index.shape[1]
+    edge_in = torch.randn(e, 5, generator=gen, dtype=torch.float64)
+    weight = torch.randn(6, 5, generator=gen, dtype=torch.float64)
+    sender = torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    receiver = torch.randn(n, 6, generator=gen, dtype=torch.float64)
+    h = torch.randn(e, 6, generator=gen, dtype=torch.float64)
+    for fn, args in ((edge_first_layer, (edge_in, weight, sender, receiver)), (scatter_sum, (h,))):
+        results = []
+        for sparse in (True, False):
+            leaves = [t.clone().requires_grad_() for t in args]
+            plan = edge_plan(edge_index, n, torch.float64, sparse=sparse)
+            assert plan.sparse == sparse
+            out = fn(*leaves, plan)
+            probe = torch.linspace(-1, 1, out.numel(), dtype=out.dtype).reshape(out.shape)
+            (out * probe).sum().backward()
+            results.append((out.detach(), [t.grad for t in leaves]))
+        (out_s, grads_s), (out_p, grads_p) = results
+        torch.testing.assert_close(out_s, out_p)
+        for gs, gp in zip(grads_s, grads_p):
+            torch.testing.assert_close(gs, gp)
+    senders, receivers = edge_index
+    reference = edge_in @ weight.T + sender[senders] + receiver[receivers]
+    plan = edge_plan(edge_index, n, torch.float64)
+    torch.testing.assert_close(edge_first_layer(edge_in, weight, sender, receiver, plan), reference)
+    inbox = torch.zeros(n, 6, dtype=torch.float64).index_add_(0, receivers, h)
+    torch.testing.assert_close(scatter_sum(h, plan), inbox)
+    torch.testing.assert_close(plan.degree[:, 0], torch.bincount(receivers, minlength=n).double())
+
+
+def test_csr_plan_without_edges() -> None:
+    plan = edge_plan(torch.zeros(2, 0, dtype=torch.long), 3, torch.float32)
+    assert scatter_sum(torch.zeros(0, 4), plan).shape == (3, 4)
+    out = edge_first_layer(
+        torch.zeros(0, 2), torch.zeros(4, 2), torch.ones(3, 4), torch.ones(3, 4), plan
+    )
+    assert out.shape == (0, 4)
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"layer_norm": True}, {"residual": "block"}])
+def test_gns_sparse_equals_plain_with_gradients(kwargs: dict) -> None:
+    """The whole GNS gives the same outputs and gradients on both message-passing paths."""
+    x, edge_index, edge_attr = _graph(n=9, seed=5)
+    torch.manual_seed(2)
+    model = GNS(**kwargs)
+    runs = []
+    for sparse in (True, False):
+        model.sparse = sparse
+        model.zero_grad()
+        out = model(x, edge_index, edge_attr)
+        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+        runs.append((out.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}))
+    (out_s, grads_s), (out_p, grads_p) = runs
+    torch.testing.assert_close(out_s, out_p, atol=1e-6, rtol=1e-5)
+    for k in grads_s:
+        torch.testing.assert_close(grads_s[k], grads_p[k], atol=1e-6, rtol=1e-5, msg=k)

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from data_gen.bench import RESULTS, CpuShare, load_average, machine_info, update_results
+from vdgns.models.sparse import CSR_LABEL
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ROOT = REPO / "data" / "paper"
@@ -297,13 +298,18 @@ def step_parts(model, opt, batches: list, split_video: bool = False) -> dict:
     return out
 
 
+GATHER_SCATTER = "gather/scatter (message passing)"
+
 #: Op kinds of the profile: aten op names (without ``aten::``) or, ending in ``*``, prefixes.
+#: Ops under the CSR products of vdgns.models.sparse count as GATHER_SCATTER (profile_step).
 CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("matmul (mm, addmm, bmm)", ("mm", "addmm", "bmm", "matmul", "_mkl*", "mkldnn_linear*")),
     ("LSTM kernels", ("lstm*", "mkldnn_rnn*", "_thnn_fused_lstm*")),
     (
-        "gather/scatter (message passing)",
+        GATHER_SCATTER,
         (
+            "embedding_bag",
+            "_embedding_bag*",
             "index",
             "index_select",
             "_index_put_impl_",
@@ -367,12 +373,18 @@ def profile_step(model, opt, batches: list) -> dict:
         wall = (time.perf_counter() - t0) / len(batches)
     cats: dict[str, float] = {}
     n_ops = 0
-    for ev in prof.key_averages():
-        if not ev.key.startswith("aten::"):
+    for ev in prof.events():
+        if not ev.name.startswith("aten::"):
             continue  # autograd/record_function wrappers: their time is inside the aten ops
-        cat = categorise(ev.key)
+        cat = categorise(ev.name)
+        parent = ev.cpu_parent
+        while parent is not None:  # the CSR products of message passing (vdgns.models.sparse)
+            if parent.name == CSR_LABEL:
+                cat = GATHER_SCATTER
+                break
+            parent = parent.cpu_parent
         cats[cat] = cats.get(cat, 0.0) + ev.self_cpu_time_total / 1e6 / len(batches)
-        n_ops += ev.count
+        n_ops += 1
     inside = sum(cats.values())
     cats["outside ops (Python, autograd engine, dispatch)"] = max(wall - inside, 0.0)
     return {"profiled_wall_s": wall, "ops_per_step": n_ops / len(batches), "seconds": cats}

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from torch_geometric.nn import MessagePassing
 
 from vdgns.models.mlp import MLP
+from vdgns.models.sparse import EdgePlan, edge_first_layer, edge_plan, scatter_sum
 
 __all__ = ["GNS", "RESIDUALS", "InteractionNetwork", "semi_implicit_euler"]
 
@@ -72,36 +73,58 @@ class InteractionNetwork(MessagePassing):
         self.edge_mlp.reset_parameters()
         self.node_mlp.reset_parameters()
 
-    def forward(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> tuple[Tensor, Tensor]:
-        """Updated ``(node latents (N, latent), edge latents (E, latent))``."""
-        edge_new = self.edge_update(x, edge_index, edge_attr)
-        aggregated = self.propagate(edge_index, message_in=edge_new, size=(x.size(0), x.size(0)))
+    def forward(
+        self, x: Tensor, edge_index: Tensor, edge_attr: Tensor, plan: EdgePlan | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Updated ``(node latents (N, latent), edge latents (E, latent))``.
+
+        ``plan``: :func:`~vdgns.models.sparse.edge_plan` of ``edge_index`` (built here if not
+        given; :class:`GNS` builds it once for all its blocks).
+        """
+        if plan is None:
+            plan = edge_plan(edge_index, x.shape[0], x.dtype)
+        edge_new = self.edge_update(x, edge_index, edge_attr, plan)
+        aggregated = self._aggregate(edge_index, edge_new, plan)
         node_new = self.node_mlp(torch.cat([x, aggregated], dim=-1))
         if self.residual:
             return x + node_new, edge_attr + edge_new
         return node_new, edge_new
 
-    def edge_update(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
+    def edge_update(
+        self, x: Tensor, edge_index: Tensor, edge_attr: Tensor, plan: EdgePlan | None = None
+    ) -> Tensor:
         """:math:`\\phi_e([e_{ij}, v_j, v_i])` (``j`` sender, ``i`` receiver).
 
         The first layer of :math:`\\phi_e` is applied as ``W_e e_ij + (W_s v + b)_j + (W_r v)_i``:
         the same numbers as the layer on the concatenation, but the sender and receiver parts (and
         the bias) are computed once per node instead of once per edge (about 40 edges per node
-        here), and the (E, 3 latent) concatenation is never built. ``index_select`` gathers
-        (its backward is ``index_add_``; advanced indexing's ``index_put_`` is ~3x slower on CPU).
+        here), and the (E, 3 latent) concatenation is never built; the gathers and their
+        backward are :func:`~vdgns.models.sparse.edge_first_layer`.
         """
+        if plan is None:
+            plan = edge_plan(edge_index, x.shape[0], x.dtype)
         first = self.edge_mlp.linears[0]
-        h = self._first_layer(x, edge_index, edge_attr, first.weight[:, : self.latent], first.bias)
+        h = self._first_layer(x, edge_attr, first.weight[:, : self.latent], first.bias, plan)
         return self.edge_mlp.layers[1:](h)
 
     def _first_layer(
-        self, x: Tensor, edge_index: Tensor, edge_in: Tensor, edge_weight: Tensor, bias: Tensor
+        self, x: Tensor, edge_in: Tensor, edge_weight: Tensor, bias: Tensor, plan: EdgePlan
     ) -> Tensor:
         """``edge_in @ edge_weight.T + (W_s x + bias)[senders] + (W_r x)[receivers]``, (E, H)."""
         w, lat = self.edge_mlp.linears[0].weight, self.latent
-        sender = F.linear(x, w[:, lat : 2 * lat], bias).index_select(0, edge_index[0])
-        h = torch.addmm(sender, edge_in, edge_weight.t())
-        return h + F.linear(x, w[:, 2 * lat :]).index_select(0, edge_index[1])
+        sender = F.linear(x, w[:, lat : 2 * lat], bias)
+        receiver = F.linear(x, w[:, 2 * lat :])
+        return edge_first_layer(edge_in, edge_weight, sender, receiver, plan)
+
+    def _aggregate(self, edge_index: Tensor, h: Tensor, plan: EdgePlan) -> Tensor:
+        """Sum of the edge rows ``h`` at their receivers, ``(N, H)``: PyG's ``propagate``
+        (``aggr="add"``) with the sum done by :func:`~vdgns.models.sparse.scatter_sum`."""
+        n = plan.n_nodes
+        return self.propagate(edge_index, message_in=h, plan=plan, size=(n, n))
+
+    def aggregate(self, inputs: Tensor, index: Tensor, plan: EdgePlan, dim_size=None) -> Tensor:
+        """The sum at the receivers (``index`` = ``plan.receivers``)."""
+        return scatter_sum(inputs, plan)
 
     def forward_factored(
         self,
@@ -110,7 +133,7 @@ class InteractionNetwork(MessagePassing):
         hidden: Tensor,
         weight: Tensor,
         bias: Tensor,
-        degree: Tensor,
+        plan: EdgePlan,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         r"""The same block with the edge latents kept *before* their last linear layer.
 
@@ -128,17 +151,18 @@ class InteractionNetwork(MessagePassing):
             edge_index: ``(2, E)``.
             hidden: ``(E, H)`` edge latents before the last linear layer of their MLP.
             weight, bias: that layer, ``(latent, H)`` and ``(latent,)``.
-            degree: ``(N, 1)`` number of incoming edges per node (float).
+            plan: :func:`~vdgns.models.sparse.edge_plan` of ``edge_index`` (its ``degree``:
+                the number of incoming edges per node).
 
         Returns:
             ``(node latents, hidden, weight, bias)`` of the block's output, in the same form.
         """
         first, last = self.edge_mlp.linears[0], self.edge_mlp.linears[-1]
         w_e = first.weight[:, : self.latent]
-        h = self._first_layer(x, edge_index, hidden, w_e @ weight, F.linear(bias, w_e, first.bias))
+        h = self._first_layer(x, hidden, w_e @ weight, F.linear(bias, w_e, first.bias), plan)
         h = self.edge_mlp.layers[1:-1](h)
-        summed = self.propagate(edge_index, message_in=h, size=(x.size(0), x.size(0)))
-        aggregated = F.linear(summed, last.weight) + degree * last.bias
+        summed = self._aggregate(edge_index, h, plan)
+        aggregated = F.linear(summed, last.weight) + plan.degree * last.bias
         return self.node_mlp(torch.cat([x, aggregated], dim=-1)), h, last.weight, last.bias
 
     def message(self, message_in: Tensor) -> Tensor:
@@ -232,6 +256,8 @@ class GNS(nn.Module):
         self.out_features = out_features
         self.latent = latent
         self.residual = residual
+        #: message passing through CSR products (``None``: on the CPU; see vdgns.models.sparse)
+        self.sparse: bool | None = None
         mlp = dict(hidden=hidden, n_hidden=n_hidden, activation=activation)
         self.node_encoder = MLP(node_in, out_features=latent, layer_norm=layer_norm, **mlp)
         self.edge_encoder = MLP(edge_in, out_features=latent, layer_norm=layer_norm, **mlp)
@@ -263,19 +289,19 @@ class GNS(nn.Module):
         """
         self._check_inputs(x, edge_index, edge_attr)
         node = encoded = self.node_encoder(x)
+        plan = edge_plan(edge_index, x.shape[0], x.dtype, self.sparse)
         if self.factored:
             enc = self.edge_encoder
             hidden, last = enc.layers[:-1](edge_attr), enc.linears[-1]
             weight, bias = last.weight, last.bias
-            degree = torch.bincount(edge_index[1], minlength=x.shape[0]).to(hidden.dtype)
             for block in self.processor:
                 node, hidden, weight, bias = block.forward_factored(
-                    node, edge_index, hidden, weight, bias, degree[:, None]
+                    node, edge_index, hidden, weight, bias, plan
                 )
         else:
             edge = self.edge_encoder(edge_attr)
             for block in self.processor:
-                node, edge = block(node, edge_index, edge)
+                node, edge = block(node, edge_index, edge, plan)
         if self.residual == "processor":
             node = node + encoded
         return self.decoder(node)

@@ -1,0 +1,159 @@
+"""The gathers and the scatter-sum of message passing, as CSR products on the CPU.
+
+A message-passing block moves (E, latent) edge tensors between nodes and edges three times: the
+first edge layer gathers the sender and receiver projections, and the updated edge latents are
+summed at their receivers; backward, each gather becomes a scatter-sum and the sum a gather.
+On a CPU torch's ``index_add_``/``scatter_add_`` run single-threaded through an expanded index
+and cost ~3x a CSR product (``torch.sparse`` on MKL) over the same numbers; the gathers of the
+first layer also cost two passes and an add. :class:`EdgePlan` holds the edge list of one graph
+as two (N x E) CSR incidence matrices (edges by receiver, edges by sender), built once per
+forward pass and shared by every block, and the two autograd functions below use them:
+
+* :func:`edge_first_layer` ``= edge_in @ W.T + P[senders] + Q[receivers]`` in one output
+  buffer (``embedding_bag`` sums both gathers, ``addmm`` adds the product in place); backward,
+  ``grad_P = S_senders @ grad`` and ``grad_Q = S_receivers @ grad``;
+* :func:`scatter_sum` ``= S_receivers @ h`` (the sum of every node's incoming edges); backward,
+  a gather.
+
+Both are the same numbers as the plain ops up to rounding (``tests/test_models.py``). On other
+devices (CUDA: atomics make ``index_add_`` fast) :func:`edge_plan` returns a plan without the
+matrices, and the functions fall back to ``index_select``/``index_add_``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["CSR_LABEL", "EdgePlan", "edge_first_layer", "edge_plan", "scatter_sum"]
+
+
+@dataclass
+class EdgePlan:
+    """One graph's edges, ready for :func:`edge_first_layer` and :func:`scatter_sum`.
+
+    Attributes:
+        senders, receivers: ``(E,)`` long, ``edge_index[0]`` and ``edge_index[1]``.
+        n_nodes: N.
+        degree: ``(N, 1)`` number of incoming edges of every node, in the latents' dtype.
+        by_receiver, by_sender: ``(N, E)`` CSR incidence matrices (row i holds a 1 for every edge
+            received, resp. sent, by node i), or ``None`` where the plain ops are used.
+    """
+
+    senders: Tensor
+    receivers: Tensor
+    n_nodes: int
+    degree: Tensor
+    by_receiver: Tensor | None = None
+    by_sender: Tensor | None = None
+
+    @property
+    def sparse(self) -> bool:
+        return self.by_receiver is not None
+
+
+def _incidence(index: Tensor, n_nodes: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """``(N, E)`` CSR matrix with a 1 at (index[e], e), and the row counts."""
+    count = torch.bincount(index, minlength=n_nodes)
+    crow = torch.zeros(n_nodes + 1, dtype=torch.long, device=index.device)
+    torch.cumsum(count, 0, out=crow[1:])
+    if bool((index[1:] >= index[:-1]).all()):
+        col = torch.arange(index.numel(), device=index.device)
+    else:
+        col = torch.argsort(index, stable=True)
+    ones = torch.ones(index.numel(), dtype=dtype, device=index.device)
+    with warnings.catch_warnings():  # "Sparse CSR tensor support is in beta state"
+        warnings.simplefilter("ignore", UserWarning)
+        matrix = torch.sparse_csr_tensor(
+            crow, col, ones, size=(n_nodes, index.numel()), check_invariants=False
+        )
+    return matrix, count
+
+
+def edge_plan(
+    edge_index: Tensor, n_nodes: int, dtype: torch.dtype, sparse: bool | None = None
+) -> EdgePlan:
+    """The :class:`EdgePlan` of ``edge_index`` (``(2, E)``: row 0 senders, row 1 receivers).
+
+    ``sparse``: use the CSR products (default: on the CPU only).
+    """
+    senders, receivers = edge_index[0], edge_index[1]
+    if sparse is None:
+        sparse = edge_index.device.type == "cpu"
+    if not sparse or edge_index.shape[1] == 0:
+        degree = torch.bincount(receivers, minlength=n_nodes).to(dtype)[:, None]
+        return EdgePlan(senders, receivers, n_nodes, degree)
+    by_receiver, count = _incidence(receivers, n_nodes, dtype)
+    by_sender, _ = _incidence(senders, n_nodes, dtype)
+    return EdgePlan(senders, receivers, n_nodes, count.to(dtype)[:, None], by_receiver, by_sender)
+
+
+CSR_LABEL = "vdgns::csr_mm"
+
+
+def _csr_mm(matrix: Tensor, dense: Tensor) -> Tensor:
+    """``matrix @ dense`` for a CSR ``matrix``; labelled for the profiler (``vdgns.bench`` counts
+    the ops under :data:`CSR_LABEL` as gathers/scatters, not as dense matmuls)."""
+    with torch.profiler.record_function(CSR_LABEL):
+        return matrix @ dense
+
+
+class _EdgeFirstLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, edge_in: Tensor, weight: Tensor, sender: Tensor, receiver: Tensor, plan):
+        n = plan.n_nodes
+        table = torch.cat([sender, receiver])  # (2N, H): rows n (senders) and N + n (receivers)
+        bags = torch.stack([plan.senders, plan.receivers + n], dim=1)
+        out = F.embedding_bag(bags, table, mode="sum")
+        torch.addmm(out, edge_in, weight.t(), out=out)
+        ctx.save_for_backward(edge_in, weight)
+        ctx.plan = plan
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        edge_in, weight = ctx.saved_tensors
+        plan = ctx.plan
+        grad = grad.contiguous()
+        g_in = grad @ weight if ctx.needs_input_grad[0] else None
+        g_w = grad.t() @ edge_in if ctx.needs_input_grad[1] else None
+        g_s = _csr_mm(plan.by_sender, grad) if ctx.needs_input_grad[2] else None
+        g_r = _csr_mm(plan.by_receiver, grad) if ctx.needs_input_grad[3] else None
+        return g_in, g_w, g_s, g_r, None
+
+
+class _ScatterSum(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, h: Tensor, plan):
+        ctx.plan = plan
+        return _csr_mm(plan.by_receiver, h)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return grad.index_select(0, ctx.plan.receivers), None
+
+
+def edge_first_layer(
+    edge_in: Tensor, weight: Tensor, sender: Tensor, receiver: Tensor, plan: EdgePlan
+) -> Tensor:
+    """``edge_in @ weight.T + sender[senders] + receiver[receivers]``, ``(E, H)``.
+
+    ``edge_in`` ``(E, K)``, ``weight`` ``(H, K)``, ``sender`` and ``receiver`` ``(N, H)`` (the
+    node projections; a bias goes into ``sender``).
+    """
+    if plan.sparse and edge_in.shape[0] > 0:
+        return _EdgeFirstLayer.apply(edge_in, weight, sender, receiver, plan)
+    h = torch.addmm(sender.index_select(0, plan.senders), edge_in, weight.t())
+    return h + receiver.index_select(0, plan.receivers)
+
+
+def scatter_sum(h: Tensor, plan: EdgePlan) -> Tensor:
+    """``(N, H)`` sum of the edge rows of ``h`` ``(E, H)`` at their receivers."""
+    if plan.sparse and h.shape[0] > 0:
+        return _ScatterSum.apply(h.contiguous(), plan)
+    out = h.new_zeros(plan.n_nodes, h.shape[1])
+    return out.index_add_(0, plan.receivers, h)
