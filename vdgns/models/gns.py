@@ -256,7 +256,8 @@ class GNS(nn.Module):
         self.out_features = out_features
         self.latent = latent
         self.residual = residual
-        #: message passing through CSR products (``None``: on the CPU; see vdgns.models.sparse)
+        #: message passing through CSR products: True, False, or None (on the CPU for graphs of
+        #: at least vdgns.models.sparse.SPARSE_MIN_EDGES edges; the same numbers either way)
         self.sparse: bool | None = None
         mlp = dict(hidden=hidden, n_hidden=n_hidden, activation=activation)
         self.node_encoder = MLP(node_in, out_features=latent, layer_norm=layer_norm, **mlp)

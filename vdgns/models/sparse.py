@@ -23,42 +23,67 @@ matrices, and the functions fall back to ``index_select``/``index_add_``.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["CSR_LABEL", "EdgePlan", "edge_first_layer", "edge_plan", "scatter_sum"]
+__all__ = [
+    "CSR_LABEL",
+    "SPARSE_MIN_EDGES",
+    "EdgePlan",
+    "edge_first_layer",
+    "edge_plan",
+    "scatter_sum",
+]
 
 
-@dataclass
+#: Below this many edges the plain ops are faster (fixed costs of the CSR products): measured on
+#: a 2-core CPU, a GNS forward on 2.8k edges took 2.7 ms with them against 2.2 ms without, on
+#: 6.6k edges 5.7 against 6.8 ms, on 46k edges (a training batch) 30 against 42 ms.
+SPARSE_MIN_EDGES = 4096
+
+
 class EdgePlan:
     """One graph's edges, ready for :func:`edge_first_layer` and :func:`scatter_sum`.
 
     Attributes:
         senders, receivers: ``(E,)`` long, ``edge_index[0]`` and ``edge_index[1]``.
         n_nodes: N.
+        sparse: whether the CSR products are used.
         degree: ``(N, 1)`` number of incoming edges of every node, in the latents' dtype.
         by_receiver, by_sender: ``(N, E)`` CSR incidence matrices (row i holds a 1 for every edge
-            received, resp. sent, by node i), or ``None`` where the plain ops are used.
+            received, resp. sent, by node i), built on first use (``by_sender`` serves only the
+            backward pass, so a rollout never builds it).
     """
 
-    senders: Tensor
-    receivers: Tensor
-    n_nodes: int
-    degree: Tensor
-    by_receiver: Tensor | None = None
-    by_sender: Tensor | None = None
+    def __init__(self, edge_index: Tensor, n_nodes: int, dtype: torch.dtype, sparse: bool):
+        self.senders, self.receivers = edge_index[0], edge_index[1]
+        self.n_nodes, self.dtype = n_nodes, dtype
+        self.sparse = sparse and edge_index.shape[1] > 0
+        count = torch.bincount(self.receivers, minlength=n_nodes)
+        self.degree = count.to(dtype)[:, None]
+        self._count = count
+        self._by_receiver: Tensor | None = None
+        self._by_sender: Tensor | None = None
 
     @property
-    def sparse(self) -> bool:
-        return self.by_receiver is not None
+    def by_receiver(self) -> Tensor:
+        if self._by_receiver is None:
+            self._by_receiver = _incidence(self.receivers, self._count, self.dtype)
+        return self._by_receiver
+
+    @property
+    def by_sender(self) -> Tensor:
+        if self._by_sender is None:
+            count = torch.bincount(self.senders, minlength=self.n_nodes)
+            self._by_sender = _incidence(self.senders, count, self.dtype)
+        return self._by_sender
 
 
-def _incidence(index: Tensor, n_nodes: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """``(N, E)`` CSR matrix with a 1 at (index[e], e), and the row counts."""
-    count = torch.bincount(index, minlength=n_nodes)
+def _incidence(index: Tensor, count: Tensor, dtype: torch.dtype) -> Tensor:
+    """``(N, E)`` CSR matrix with a 1 at (index[e], e); ``count``: the row counts."""
+    n_nodes = count.numel()
     crow = torch.zeros(n_nodes + 1, dtype=torch.long, device=index.device)
     torch.cumsum(count, 0, out=crow[1:])
     if bool((index[1:] >= index[:-1]).all()):
@@ -68,10 +93,9 @@ def _incidence(index: Tensor, n_nodes: int, dtype: torch.dtype) -> tuple[Tensor,
     ones = torch.ones(index.numel(), dtype=dtype, device=index.device)
     with warnings.catch_warnings():  # "Sparse CSR tensor support is in beta state"
         warnings.simplefilter("ignore", UserWarning)
-        matrix = torch.sparse_csr_tensor(
+        return torch.sparse_csr_tensor(
             crow, col, ones, size=(n_nodes, index.numel()), check_invariants=False
         )
-    return matrix, count
 
 
 def edge_plan(
@@ -79,17 +103,12 @@ def edge_plan(
 ) -> EdgePlan:
     """The :class:`EdgePlan` of ``edge_index`` (``(2, E)``: row 0 senders, row 1 receivers).
 
-    ``sparse``: use the CSR products (default: on the CPU only).
+    ``sparse``: use the CSR products; by default on the CPU for graphs of at least
+    :data:`SPARSE_MIN_EDGES` edges.
     """
-    senders, receivers = edge_index[0], edge_index[1]
     if sparse is None:
-        sparse = edge_index.device.type == "cpu"
-    if not sparse or edge_index.shape[1] == 0:
-        degree = torch.bincount(receivers, minlength=n_nodes).to(dtype)[:, None]
-        return EdgePlan(senders, receivers, n_nodes, degree)
-    by_receiver, count = _incidence(receivers, n_nodes, dtype)
-    by_sender, _ = _incidence(senders, n_nodes, dtype)
-    return EdgePlan(senders, receivers, n_nodes, count.to(dtype)[:, None], by_receiver, by_sender)
+        sparse = edge_index.device.type == "cpu" and edge_index.shape[1] >= SPARSE_MIN_EDGES
+    return EdgePlan(edge_index, n_nodes, dtype, sparse)
 
 
 CSR_LABEL = "vdgns::csr_mm"
