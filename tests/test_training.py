@@ -4,6 +4,8 @@ LightningModules, and ``python -m vdgns.fit`` end to end into a real MLflow stor
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 
 import lightning as L
 import mlflow
@@ -73,6 +75,49 @@ def test_distributed_ranks_split_the_states(dm):
     states = [set(np.array(r) // ds.n_traj) for r in ranks]
     assert len(states[0] & states[1]) <= 1  # disjoint (but for the padding)
     assert len(states[0] | states[1]) == len(ds)
+
+
+def test_several_workers_give_the_same_batches(tiny_data):
+    """DataLoader workers (forked after the parent opened the HDF5 file) read the same batches as
+    the main process, epoch after epoch, each through its own handle."""
+    out = {}
+    for nw in (0, 2):
+        dm = VideoStateDataModule(root=str(tiny_data), batch_size=4, num_workers=nw, seed=3)
+        dm.setup("fit")
+        dm.dataset("train").read_window(0, 10)  # the parent holds an open handle before forking
+        loader = dm.train_dataloader()
+        out[nw] = []
+        for epoch in (0, 1):
+            loader.sampler.set_epoch(epoch)
+            out[nw] += batches(dm, loader, 3)
+    assert len(out[0]) == len(out[2]) == 6
+    assert not torch.equal(out[0][0]["video_trajectory"], out[0][3]["video_trajectory"])
+    for a, b in zip(out[0], out[2]):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.equal(a[key], b[key]), key
+
+
+_FORKED: dict = {}
+
+
+def _handle_pid() -> tuple[int, int]:
+    ds = _FORKED["ds"]  # inherited through fork, with the parent's open handle
+    ds.read_window(0, 10)
+    return ds._file_pid, os.getpid()
+
+
+def test_forked_process_opens_its_own_handle(dm):
+    ds = dm.dataset("train")
+    ds.read_window(0, 10)
+    assert ds._file_pid == os.getpid()
+    _FORKED["ds"] = ds
+    try:
+        with multiprocessing.get_context("fork").Pool(1) as pool:
+            handle_pid, child_pid = pool.apply(_handle_pid)
+    finally:
+        _FORKED.clear()
+    assert child_pid != os.getpid() and handle_pid == child_pid
 
 
 def test_noise_only_in_training(dm):

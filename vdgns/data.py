@@ -14,6 +14,7 @@ while the trainer trains; validation and test see clean data.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -104,6 +105,7 @@ class StateDataset(Dataset):
                 )
             self.candidates.append(same)
         self._file: h5py.File | None = None
+        self._file_pid: int | None = None
 
     def _check_finite(self) -> None:
         """Positions with NaN or inf would poison training silently: refuse them, naming the trajectory."""
@@ -132,8 +134,12 @@ class StateDataset(Dataset):
 
     @property
     def file(self) -> h5py.File:
-        if self._file is None:  # opened in the process that reads (each DataLoader worker its own)
+        """The split's HDF5 file, opened in the process that reads it: every DataLoader worker
+        opens its own handle, also when forked from a parent that has one open already (an HDF5
+        handle must not be shared between processes)."""
+        if self._file is None or self._file_pid != os.getpid():
             self._file = h5py.File(self.path, "r")
+            self._file_pid = os.getpid()
         return self._file
 
     def __getstate__(self):
