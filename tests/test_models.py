@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from vdgns.models import GNS, MLP, InteractionNetwork, VideoEncoder, semi_implicit_euler
-from vdgns.models.sparse import edge_first_layer, edge_plan, scatter_sum
+from vdgns.models.sparse import SPARSE_MIN_EDGES, edge_first_layer, edge_plan, scatter_sum
 
 
 def _sizes(mlp: MLP) -> list[tuple[int, int]]:
@@ -462,3 +462,24 @@ def test_gns_sparse_equals_plain_with_gradients(kwargs: dict) -> None:
     torch.testing.assert_close(out_s, out_p, atol=1e-6, rtol=1e-5)
     for k in grads_s:
         torch.testing.assert_close(grads_s[k], grads_p[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_gns_under_bfloat16_autocast_on_a_large_graph() -> None:
+    """MKL's sparse products have no bfloat16 kernels: under autocast (Lightning's
+    ``precision="bf16-mixed"`` on a CPU) a graph above the CSR threshold takes the plain ops."""
+    gen = torch.Generator().manual_seed(0)
+    n = 600
+    receivers = torch.arange(n).repeat_interleave(8)
+    senders = torch.randint(0, n, (receivers.numel(),), generator=gen)
+    edge_index = torch.stack([senders, receivers])
+    assert edge_index.shape[1] >= SPARSE_MIN_EDGES
+    x = torch.randn(n, 14, generator=gen)
+    edge_attr = torch.randn(edge_index.shape[1], 3, generator=gen)
+    torch.manual_seed(0)
+    model = GNS()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(x, edge_index, edge_attr)
+    out.float().square().sum().backward()
+    assert out.dtype == torch.bfloat16 and torch.isfinite(out.float()).all()
+    reference = model(x, edge_index, edge_attr)  # float32, through the CSR products
+    torch.testing.assert_close(out.float(), reference, atol=0.05, rtol=0.05)

@@ -156,6 +156,16 @@ class _ScatterSum(torch.autograd.Function):
         return grad.index_select(0, ctx.plan.receivers), None
 
 
+def _use_csr(plan: EdgePlan, *tensors: Tensor) -> bool:
+    """The CSR products serve float32/float64 tensors of the plan's dtype outside autocast (MKL's
+    sparse products have no bfloat16/half kernels; under autocast the plain ops cast as usual)."""
+    if not plan.sparse or plan.dtype not in (torch.float32, torch.float64):
+        return False
+    if torch.is_autocast_enabled(plan.senders.device.type):
+        return False
+    return all(t.dtype == plan.dtype for t in tensors)
+
+
 def edge_first_layer(
     edge_in: Tensor, weight: Tensor, sender: Tensor, receiver: Tensor, plan: EdgePlan
 ) -> Tensor:
@@ -164,7 +174,7 @@ def edge_first_layer(
     ``edge_in`` ``(E, K)``, ``weight`` ``(H, K)``, ``sender`` and ``receiver`` ``(N, H)`` (the
     node projections; a bias goes into ``sender``).
     """
-    if plan.sparse and edge_in.shape[0] > 0:
+    if _use_csr(plan, edge_in, weight, sender, receiver):
         return _EdgeFirstLayer.apply(edge_in, weight, sender, receiver, plan)
     h = torch.addmm(sender.index_select(0, plan.senders), edge_in, weight.t())
     return h + receiver.index_select(0, plan.receivers)
@@ -172,7 +182,7 @@ def edge_first_layer(
 
 def scatter_sum(h: Tensor, plan: EdgePlan) -> Tensor:
     """``(N, H)`` sum of the edge rows of ``h`` ``(E, H)`` at their receivers."""
-    if plan.sparse and h.shape[0] > 0:
+    if _use_csr(plan, h):
         return _ScatterSum.apply(h.contiguous(), plan)
     out = h.new_zeros(plan.n_nodes, h.shape[1])
     return out.index_add_(0, plan.receivers, h)
