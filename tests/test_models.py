@@ -483,3 +483,17 @@ def test_gns_under_bfloat16_autocast_on_a_large_graph() -> None:
     assert out.dtype == torch.bfloat16 and torch.isfinite(out.float()).all()
     reference = model(x, edge_index, edge_attr)  # float32, through the CSR products
     torch.testing.assert_close(out.float(), reference, atol=0.05, rtol=0.05)
+
+
+def test_csr_plan_only_where_it_pays(monkeypatch) -> None:
+    """Default plans: CSR on the CPU from SPARSE_MIN_EDGES edges, where torch has MKL's sparse
+    products (probed once); plain ops below the threshold or without them."""
+    from vdgns.models import sparse
+
+    assert sparse.csr_products_available()  # the Linux CPU wheel this project pins
+    small = torch.zeros(2, SPARSE_MIN_EDGES - 1, dtype=torch.long)
+    large = torch.zeros(2, SPARSE_MIN_EDGES, dtype=torch.long)
+    assert not edge_plan(small, 1, torch.float32).sparse
+    assert edge_plan(large, 1, torch.float32).sparse
+    monkeypatch.setattr(sparse, "csr_products_available", lambda: False)
+    assert not edge_plan(large, 1, torch.float32).sparse

@@ -16,12 +16,14 @@ forward pass and shared by every block, and the two autograd functions below use
   a gather.
 
 Both are the same numbers as the plain ops up to rounding (``tests/test_models.py``). On other
-devices (CUDA: atomics make ``index_add_`` fast) :func:`edge_plan` returns a plan without the
-matrices, and the functions fall back to ``index_select``/``index_add_``.
+devices (CUDA: atomics make ``index_add_`` fast), for graphs under :data:`SPARSE_MIN_EDGES`
+edges, under autocast, and on torch builds without MKL's sparse routines (macOS),
+:func:`edge_plan` and the functions fall back to ``index_select``/``index_add_``.
 """
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import torch
@@ -32,6 +34,7 @@ __all__ = [
     "CSR_LABEL",
     "SPARSE_MIN_EDGES",
     "EdgePlan",
+    "csr_products_available",
     "edge_first_layer",
     "edge_plan",
     "scatter_sum",
@@ -98,6 +101,19 @@ def _incidence(index: Tensor, count: Tensor, dtype: torch.dtype) -> Tensor:
         )
 
 
+@functools.cache
+def csr_products_available() -> bool:
+    """Whether this torch build multiplies CPU CSR matrices with MKL (Linux and Windows wheels
+    do; macOS builds have no MKL sparse routines, and there the plain ops are used)."""
+    if not torch.backends.mkl.is_available():
+        return False
+    try:
+        matrix = _incidence(torch.tensor([0, 1]), torch.tensor([1, 1]), torch.float32)
+        return bool(torch.equal(matrix @ torch.ones(2, 1), torch.ones(2, 1)))
+    except (RuntimeError, NotImplementedError):
+        return False
+
+
 def edge_plan(
     edge_index: Tensor, n_nodes: int, dtype: torch.dtype, sparse: bool | None = None
 ) -> EdgePlan:
@@ -107,7 +123,11 @@ def edge_plan(
     :data:`SPARSE_MIN_EDGES` edges.
     """
     if sparse is None:
-        sparse = edge_index.device.type == "cpu" and edge_index.shape[1] >= SPARSE_MIN_EDGES
+        sparse = (
+            edge_index.device.type == "cpu"
+            and edge_index.shape[1] >= SPARSE_MIN_EDGES
+            and csr_products_available()
+        )
     return EdgePlan(edge_index, n_nodes, dtype, sparse)
 
 
