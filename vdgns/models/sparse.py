@@ -107,9 +107,10 @@ def csr_products_available() -> bool:
     do; macOS builds have no MKL sparse routines, and there the plain ops are used)."""
     if not torch.backends.mkl.is_available():
         return False
-    try:
-        matrix = _incidence(torch.tensor([0, 1]), torch.tensor([1, 1]), torch.float32)
-        return bool(torch.equal(matrix @ torch.ones(2, 1), torch.ones(2, 1)))
+    try:  # outside any autocast or grad mode of the first caller
+        with torch.autocast("cpu", enabled=False), torch.no_grad():
+            matrix = _incidence(torch.tensor([0, 1]), torch.tensor([1, 1]), torch.float32)
+            return bool(torch.equal(matrix @ torch.ones(2, 1), torch.ones(2, 1)))
     except (RuntimeError, NotImplementedError):
         return False
 
