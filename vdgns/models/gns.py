@@ -83,16 +83,14 @@ class InteractionNetwork(MessagePassing):
         """
         if plan is None:
             plan = edge_plan(edge_index, x.shape[0], x.dtype)
-        edge_new = self.edge_update(x, edge_index, edge_attr, plan)
+        edge_new = self.edge_update(x, edge_attr, plan)
         aggregated = self._aggregate(edge_index, edge_new, plan)
         node_new = self.node_mlp(torch.cat([x, aggregated], dim=-1))
         if self.residual:
             return x + node_new, edge_attr + edge_new
         return node_new, edge_new
 
-    def edge_update(
-        self, x: Tensor, edge_index: Tensor, edge_attr: Tensor, plan: EdgePlan | None = None
-    ) -> Tensor:
+    def edge_update(self, x: Tensor, edge_attr: Tensor, plan: EdgePlan) -> Tensor:
         """:math:`\\phi_e([e_{ij}, v_j, v_i])` (``j`` sender, ``i`` receiver).
 
         The first layer of :math:`\\phi_e` is applied as ``W_e e_ij + (W_s v + b)_j + (W_r v)_i``:
@@ -101,8 +99,6 @@ class InteractionNetwork(MessagePassing):
         here), and the (E, 3 latent) concatenation is never built; the gathers and their
         backward are :func:`~vdgns.models.sparse.edge_first_layer`.
         """
-        if plan is None:
-            plan = edge_plan(edge_index, x.shape[0], x.dtype)
         first = self.edge_mlp.linears[0]
         h = self._first_layer(x, edge_attr, first.weight[:, : self.latent], first.bias, plan)
         return self.edge_mlp.layers[1:](h)

@@ -69,6 +69,15 @@ class EdgePlan:
         self._count = count
         self._by_receiver: Tensor | None = None
         self._by_sender: Tensor | None = None
+        self._bags: Tensor | None = None
+
+    @property
+    def bags(self) -> Tensor:
+        """``(E, 2)``: rows ``senders`` and ``N + receivers`` of the (2N, H) table of
+        :func:`edge_first_layer` (one bag of two rows per edge), built once for all blocks."""
+        if self._bags is None:
+            self._bags = torch.stack([self.senders, self.receivers + self.n_nodes], dim=1)
+        return self._bags
 
     @property
     def by_receiver(self) -> Tensor:
@@ -145,10 +154,8 @@ def _csr_mm(matrix: Tensor, dense: Tensor) -> Tensor:
 class _EdgeFirstLayer(torch.autograd.Function):
     @staticmethod
     def forward(ctx, edge_in: Tensor, weight: Tensor, sender: Tensor, receiver: Tensor, plan):
-        n = plan.n_nodes
         table = torch.cat([sender, receiver])  # (2N, H): rows n (senders) and N + n (receivers)
-        bags = torch.stack([plan.senders, plan.receivers + n], dim=1)
-        out = F.embedding_bag(bags, table, mode="sum")
+        out = F.embedding_bag(plan.bags, table, mode="sum")
         torch.addmm(out, edge_in, weight.t(), out=out)
         ctx.save_for_backward(edge_in, weight)
         ctx.plan = plan
