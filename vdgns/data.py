@@ -26,6 +26,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from vdgns import schema
+from vdgns.appearance import KINDS, AppearanceConfig, Restyler
 from vdgns.features import Graph, NoiseConfig, Stats, build_graph
 
 PAIRINGS = ("other", "any")
@@ -55,6 +56,8 @@ class StateDataset(Dataset):
         pairing: ``"other"`` - a video of another trajectory of the same material (the authors');
             ``"any"`` - any video of the material, its own trajectory included.
         state_stride: keep every n-th state (cheaper validation).
+        appearance: with ``kind: random``, every video drawn is re-rendered with a random look
+            (:mod:`vdgns.appearance`); the sampler then yields ``(code, style seed)`` pairs.
     """
 
     def __init__(
@@ -65,6 +68,7 @@ class StateDataset(Dataset):
         video_frames: int | None = None,
         pairing: str = "other",
         state_stride: int = 1,
+        appearance: AppearanceConfig | None = None,
     ) -> None:
         if pairing not in PAIRINGS:
             raise DataError(f"pairing={pairing!r}: choose one of {PAIRINGS}")
@@ -106,6 +110,12 @@ class StateDataset(Dataset):
             self.candidates.append(same)
         self._file: h5py.File | None = None
         self._file_pid: int | None = None
+        self.restyler: Restyler | None = None
+        if appearance is not None and appearance.kind == "random":
+            try:
+                self.restyler = Restyler(self.info, appearance, self.video_frames)
+            except ValueError as e:
+                raise DataError(str(e)) from None
 
     def _check_finite(self) -> None:
         """Positions with NaN or inf would poison training silently: refuse them, naming the trajectory."""
@@ -151,17 +161,24 @@ class StateDataset(Dataset):
         """Positions x_{t-C} .. x_{t+1}: (C + 2, N, 2) float32."""
         return self.file[self.names[k]]["position"][t - self.history : t + 2]
 
-    def read_video(self, k: int) -> np.ndarray:
-        return self.file[self.names[k]]["video"][: self.video_frames]
+    def read_video(self, k: int, style_seed: int | None = None) -> np.ndarray:
+        """Video of trajectory ``k``: as stored, or re-rendered with the style drawn from
+        ``style_seed`` (only where the dataset re-renders, see ``appearance``)."""
+        if style_seed is None or self.restyler is None:
+            return self.file[self.names[k]]["video"][: self.video_frames]
+        group = self.file[self.names[k]]
+        style = self.restyler.draw(np.random.default_rng(style_seed))
+        return self.restyler.render(k, group, style)
 
-    def __getitem__(self, code: int) -> dict:
+    def __getitem__(self, code: int | tuple[int, int]) -> dict:
+        code, style_seed = code if isinstance(code, tuple) else (code, None)
         state, video = divmod(int(code), self.n_traj)
         k, t = self.state(state)
         w = torch.from_numpy(self.read_window(k, t)).transpose(0, 1)  # (N, C + 2, 2)
         return {
             "window": w[:, :-1],
             "target": w[:, -1] - 2 * w[:, -2] + w[:, -3],
-            "video": torch.from_numpy(self.read_video(video)),
+            "video": torch.from_numpy(self.read_video(video, style_seed)),
             "material": int(self.material_index[k]),
             "video_material": int(self.material_index[video]),
             "trajectory": k,
@@ -173,7 +190,8 @@ class StateDataset(Dataset):
 class PairedSampler(DistributedSampler):
     """Shuffles states and pairs each with a class-matched video, anew every epoch.
 
-    Yields ``state * n_trajectories + video_trajectory``. A ``DistributedSampler``: with
+    Yields ``state * n_trajectories + video_trajectory``, or ``(that code, style seed)`` where
+    the dataset re-renders its videos (the seed fixes the video's look). A ``DistributedSampler``: with
     ``num_replicas`` ranks each takes every ``num_replicas``-th code of the same sequence, and
     Lightning calls ``set_epoch`` on it (and does not wrap it again).
 
@@ -210,13 +228,23 @@ class PairedSampler(DistributedSampler):
         states = rng.permutation(len(ds)) if self.shuffle else np.arange(len(ds))
         return states * ds.n_traj + ds.draw_videos(states, rng)
 
+    def style_seeds(self, n: int) -> np.ndarray:
+        """One seed per drawn sample for the look of its video, from (seed, epoch) like the
+        pairing (a separate stream, so the pairing is the same with and without re-rendering)."""
+        rng = np.random.default_rng([self.seed, self.epoch if self.per_epoch else 0, 1])
+        return rng.integers(2**62, size=n)
+
     def __iter__(self):
         codes = self.codes()
         if self.drop_last:
             codes = codes[: self.total_size]
         else:
             codes = np.concatenate([codes, codes[: self.total_size - len(codes)]])
-        return iter(codes[self.rank : self.total_size : self.num_replicas].tolist())
+        mine = slice(self.rank, self.total_size, self.num_replicas)
+        if self.dataset.restyler is None:
+            return iter(codes[mine].tolist())
+        seeds = self.style_seeds(self.total_size)
+        return iter(zip(codes[mine].tolist(), seeds[mine].tolist()))
 
 
 def collate(samples: list[dict]) -> dict:
@@ -255,7 +283,7 @@ class VideoStateDataModule(L.LightningDataModule):
     """Class-matched state/video batches of a data set made by ``make data``.
 
     Args:
-        root: data folder with ``train.h5``, ``test.h5``, ``sweep.h5`` and ``metadata.json``.
+        root: data folder with ``train.h5``, ``val.h5``, ``test.h5``, ``sweep.h5``, ``metadata.json``.
         batch_size: states per batch, per device (DDP multiplies it by the number of devices).
         history: C past velocities (3 in the paper).
         radius: connectivity radius R; ``None`` takes the data set's (0.12).
@@ -264,7 +292,10 @@ class VideoStateDataModule(L.LightningDataModule):
         pairing: ``"other"`` (a video of another trajectory of the same material, the authors') or
             ``"any"`` (the state's own trajectory allowed).
         noise: training noise (``kind``: gaussian as the paper, random_walk as DeepMind, or none).
-        val_split: split used for validation (the paper has train and test only).
+        appearance: how training videos look (``kind``: stored as the paper, or random: every
+            draw re-rendered with a random colour, opacity, background and mirror image).
+        val_split: split used for ``val/*`` and checkpoint selection: ``val``, a split of its own
+            (the paper has train and test only; choosing on test would flatter Table 1).
         val_state_stride: validate on every n-th state to keep validation cheap.
         num_workers: DataLoader worker processes (each opens its own HDF5 handle).
         seed: seed of shuffling and pairing.
@@ -280,7 +311,8 @@ class VideoStateDataModule(L.LightningDataModule):
         video_frames: int | None = None,
         pairing: str = "other",
         noise: NoiseConfig = NoiseConfig(),  # noqa: B008 - a frozen-by-convention default
-        val_split: str = "test",
+        appearance: AppearanceConfig = AppearanceConfig(),  # noqa: B008
+        val_split: str = "val",
         val_state_stride: int = 10,
         num_workers: int = 0,
         seed: int = 0,
@@ -293,6 +325,15 @@ class VideoStateDataModule(L.LightningDataModule):
         self.save_hyperparameters(logger=False)  # the entry point logs the whole config
         self.root = resolve_root(root)
         self.noise = noise if isinstance(noise, NoiseConfig) else NoiseConfig(**noise)
+        self.appearance = (
+            appearance
+            if isinstance(appearance, AppearanceConfig)
+            else AppearanceConfig(**appearance)
+        )
+        if self.appearance.kind not in KINDS:
+            raise DataError(
+                f"data.appearance.kind={self.appearance.kind!r}: choose one of {KINDS}"
+            )
         self.metadata = schema.load_metadata(self.root)
         self.stats = Stats.from_metadata(self.metadata, radius)
         self._stats_device: dict = {}
@@ -303,6 +344,14 @@ class VideoStateDataModule(L.LightningDataModule):
         key = f"{split}/{state_stride}"
         if key not in self.datasets:
             path = schema.split_path(self.root, split)
+            if not path.exists() and split == "val":
+                preset = self.metadata.get("preset", "<preset>")
+                raise DataError(
+                    f"{path} is missing: {self.root} was made before the presets had a validation "
+                    f"split. Add it with `python -m data_gen --preset {preset} --out {self.root}` "
+                    f"(`make data PRESET={preset}`; the existing files stay as they are), or "
+                    f"validate on another split with --data.val_split"
+                )
             if not path.exists():
                 raise DataError(
                     f"{path} is missing: the data folder {self.root} has no {split!r} split; "
@@ -310,7 +359,13 @@ class VideoStateDataModule(L.LightningDataModule):
                 )
             h = self.hparams
             self.datasets[key] = StateDataset(
-                path, h.history, h.first_frame, h.video_frames, h.pairing, state_stride
+                path,
+                h.history,
+                h.first_frame,
+                h.video_frames,
+                h.pairing,
+                state_stride,
+                appearance=self.appearance if split == "train" else None,
             )
         return self.datasets[key]
 

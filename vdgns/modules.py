@@ -56,12 +56,18 @@ class VideoEncoderConfig:
             ``conf/model/vdgns.yaml`` (centred, which keeps Adam from moving all weights of the
             12288-input layer together and the encoder from collapsing to one P); 0, the class
             default, is the authors' [0, 1] and what checkpoints made before the option load with.
+        inputs: ``frames`` (Table 2), ``differences`` (frame differences) or ``both``.
+        pool: average ``pool x pool`` pixel blocks before the frame encoder (1: Table 2).
+        conv_channels: 3x3 stride-2 convolutions before the frame MLP (empty: Table 2).
     """
 
     frame_layers: list[int] = field(default_factory=lambda: [256, 192, 192])
     lstm_input: int = 32
     lstm_hidden: int = 32
     pixel_offset: float = 0.0
+    inputs: str = "frames"
+    pool: int = 1
+    conv_channels: list[int] = field(default_factory=list)
 
 
 class Simulator(L.LightningModule):

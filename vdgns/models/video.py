@@ -5,6 +5,12 @@ Paper section 2 and Appendix B, Table 2 (REFERENCE section 4): every frame is fl
 layer, linearly mapped to the LSTM input (32), the sequence runs through a single-layer LSTM with
 a 32-dimensional hidden state, and the LSTM output at the last frame is mapped to
 ``P = tanh(W h + b)`` with 4 values (the size of the baseline's one-hot material class).
+
+Beyond Table 2, three options change what the frame encoder sees (all off by default):
+``pool`` averages p x p pixel blocks first, ``inputs`` feeds the frame differences
+``F^t - F^{t-1}`` (zero wherever a still camera sees no motion, so the background drops out)
+instead of, or beside, the frames, and ``conv_channels`` puts a stack of 3x3 stride-2
+convolutions (ReLU) before the frame MLP.
 """
 
 from __future__ import annotations
@@ -16,7 +22,10 @@ from torch import Tensor, nn
 
 from vdgns.models.mlp import MLP
 
-__all__ = ["VideoEncoder"]
+__all__ = ["INPUTS", "VideoEncoder"]
+
+#: What the frame encoder is fed: the frames, their differences, or both as channels.
+INPUTS = ("frames", "differences", "both")
 
 
 class VideoEncoder(nn.Module):
@@ -44,6 +53,11 @@ class VideoEncoder(nn.Module):
         activation: activation of the frame MLP (``"tanh"``).
         pixel_offset: subtracted from the [0, 1] pixel values (0.5 centres them); folded into
             the first layer's bias, so it costs nothing.
+        inputs: ``"frames"`` (Table 2), ``"differences"`` (``F^t - F^{t-1}``, zero for the first
+            frame) or ``"both"`` (frames and differences as 2C channels).
+        pool: average ``pool x pool`` pixel blocks before the frame encoder (1: none).
+        conv_channels: output channels of 3x3, stride-2 convolutions (ReLU) applied to every
+            frame before the frame MLP, e.g. ``(16, 32, 32)``; empty: none (Table 2).
 
     Shapes:
         ``video`` ``(B, F, H, W, C)``: float in ``[0, 1]``, or ``uint8`` (then divided by 255
@@ -60,16 +74,34 @@ class VideoEncoder(nn.Module):
         encoding_dim: int = 4,
         activation: str = "tanh",
         pixel_offset: float = 0.0,
+        inputs: str = "frames",
+        pool: int = 1,
+        conv_channels: Sequence[int] = (),
     ) -> None:
         super().__init__()
         self.pixel_offset = float(pixel_offset)
         if not frame_layers:
             raise ValueError("frame_layers needs at least one layer size, e.g. (256, 192, 192)")
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs={inputs!r}: choose one of {INPUTS}")
         height, width = (image_size, image_size) if isinstance(image_size, int) else image_size
+        if pool < 1 or height % pool or width % pool:
+            raise ValueError(
+                f"pool={pool} must be a positive divisor of the frame size {height}x{width}"
+            )
         self.frame_shape = (int(height), int(width), int(channels))
+        self.inputs, self.pool = inputs, int(pool)
         frame_layers = [int(s) for s in frame_layers]
+        c, h, w = channels * (2 if inputs == "both" else 1), height // pool, width // pool
+        convs: list[nn.Module] = []
+        self._conv_flops = 0  # per frame
+        for out in conv_channels:
+            convs += [nn.Conv2d(c, int(out), 3, stride=2, padding=1), nn.ReLU()]
+            self._conv_flops += 2 * c * int(out) * 9 * ((h + 1) // 2) * ((w + 1) // 2)
+            c, h, w = int(out), (h + 1) // 2, (w + 1) // 2
+        self.conv = nn.Sequential(*convs)
         self.frame_encoder = MLP(
-            height * width * channels,
+            c * h * w,
             frame_layers[:-1],
             frame_layers[-1],
             activation=activation,
@@ -85,6 +117,9 @@ class VideoEncoder(nn.Module):
     def reset_parameters(self) -> None:
         """Re-draw every weight with PyTorch's default initialisation."""
         self.frame_encoder.reset_parameters()
+        for layer in self.conv:
+            if isinstance(layer, nn.Conv2d):
+                layer.reset_parameters()
         if isinstance(self.projection, nn.Linear):
             self.projection.reset_parameters()
         self.lstm.reset_parameters()
@@ -103,15 +138,18 @@ class VideoEncoder(nn.Module):
             raise ValueError(
                 f"VideoEncoder: video must be float in [0, 1] or uint8, got {video.dtype}"
             )
-        pixels = video.reshape(batch * frames, -1).to(dtype)
-        first = self.frame_encoder.linears[0]
-        # uint8: the 1/255 goes into the first product (alpha), not a pass over every pixel.
-        scale = 1.0 / 255.0 if video.dtype == torch.uint8 else 1.0
-        bias = first.bias
-        if self.pixel_offset:  # W (x - o) + b = W x + (b - o * sum_j W_ij)
-            bias = bias - self.pixel_offset * first.weight.sum(1)
-        hidden = torch.addmm(bias, pixels, first.weight.t(), alpha=scale)
-        encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
+        if self.inputs == "frames" and self.pool == 1 and not len(self.conv):
+            pixels = video.reshape(batch * frames, -1).to(dtype)
+            first = self.frame_encoder.linears[0]
+            # uint8: the 1/255 goes into the first product (alpha), not a pass over every pixel.
+            scale = 1.0 / 255.0 if video.dtype == torch.uint8 else 1.0
+            bias = first.bias
+            if self.pixel_offset:  # W (x - o) + b = W x + (b - o * sum_j W_ij)
+                bias = bias - self.pixel_offset * first.weight.sum(1)
+            hidden = torch.addmm(bias, pixels, first.weight.t(), alpha=scale)
+            encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
+        else:
+            encoded = self.frame_encoder(self._frame_features(video, dtype).flatten(1))
         sequence = self.projection(encoded).reshape(batch, frames, -1)  # (B, F, 32)
         outputs, _ = self.lstm(sequence)  # (B, F, hidden)
         if lengths is None:
@@ -120,6 +158,25 @@ class VideoEncoder(nn.Module):
             index = self._check_lengths(lengths, batch, frames, outputs.device)
             last = outputs[torch.arange(batch, device=outputs.device), index - 1]
         return torch.tanh(self.head(last))
+
+    def _frame_features(self, video: Tensor, dtype: torch.dtype) -> Tensor:
+        """``(B * F, C', H', W')`` input of the frame MLP: pooled frames and/or differences,
+        through the convolutions."""
+        batch, frames, h, w, c = video.shape
+        x = video.to(dtype)
+        if video.dtype == torch.uint8:
+            x = x / 255.0
+        x = x.reshape(batch * frames, h, w, c).permute(0, 3, 1, 2)  # (B * F, C, H, W)
+        if self.pool > 1:
+            x = nn.functional.avg_pool2d(x, self.pool)
+        x = x.reshape(batch, frames, *x.shape[1:])
+        parts = []
+        if self.inputs in ("frames", "both"):
+            parts.append(x - self.pixel_offset)
+        if self.inputs in ("differences", "both"):
+            parts.append(torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1))
+        x = torch.cat(parts, dim=2).flatten(0, 1)
+        return self.conv(x)
 
     def _check_video(self, video: Tensor) -> tuple[int, int]:
         """``(B, F)`` of a well-formed video, else a ValueError that shows both shapes."""
@@ -164,7 +221,7 @@ class VideoEncoder(nn.Module):
         ``2 * 4 * hidden * (input + hidden)``. Biases, activations and the LSTM's elementwise
         gate arithmetic are not counted.
         """
-        total = self.frame_encoder.flops(n_frames)
+        total = self.frame_encoder.flops(n_frames) + self._conv_flops * n_frames
         if isinstance(self.projection, nn.Linear):
             total += 2 * self.projection.in_features * self.projection.out_features * n_frames
         hidden, inputs = self.lstm.hidden_size, self.lstm.input_size
