@@ -2,7 +2,9 @@
 
 Quadratic B-spline kernel, APIC transfer, the four materials of taichi_elements' ``mpm_solver.py``
 (water, elastic, snow, Drucker-Prager sand), in the unit box with walls ``padding`` cells from each
-side and gravity ``(0, cfg.gravity)``. Units: metres, seconds, kilograms (unit box = 1 m).
+side and gravity ``(0, cfg.gravity)``. The walls are frictionless slip walls by default; with
+``wall_friction`` = mu > 0 they apply Coulomb friction to the tangential grid velocity, as
+taichi_elements' colliders do. Units: metres, seconds, kilograms (unit box = 1 m).
 
 Many trajectories run in one launch: the particles of all of them sit in one flat array with a
 per-particle trajectory id, and each trajectory scatters only into its own grid slice
@@ -60,6 +62,14 @@ class MPMConfig:
     gravity: float = -9.8
     particles_per_cell: float = 4.0
     r_min: float = 0.1
+    wall_friction: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.wall_friction >= 0.0 and math.isfinite(self.wall_friction)):
+            raise ValueError(
+                f"solver.wall_friction={self.wall_friction!r}: the Coulomb coefficient of the "
+                f"walls must be a finite number >= 0 (0 = frictionless walls)"
+            )
 
     @property
     def dx(self) -> float:
@@ -93,13 +103,14 @@ class MPMConfig:
 
 @dataclass
 class Disc:
-    """One trajectory's initial condition: a disc of particles at rest."""
+    """One trajectory's initial condition: a disc of particles, at rest unless ``velocity`` is set."""
 
     material: str  # one of MATERIALS
     friction_angle: float  # degrees, used by sand only
     centre: np.ndarray  # (2,)
     radius: float
     positions: np.ndarray  # (N, 2) float32 initial particle positions
+    velocity: tuple[float, float] = (0.0, 0.0)  # initial velocity of every particle (m/s)
 
 
 class UnstableSimulation(RuntimeError):
@@ -263,6 +274,20 @@ def _sand_projection(sig, jp, alpha, mu0, la0):  # (mat2, f32 x4) -> (mat2, f32)
     return out, new_jp
 
 
+@ti.func
+def _coulomb(tangential, normal, mu):  # (f32, f32, f32) -> f32
+    """Tangential wall velocity after Coulomb friction: |v_t| reduced by mu |v_n|, down to zero.
+
+    Called only where the normal component ``normal`` points into the wall (contact), as
+    taichi_elements' colliders do; mu = 0 returns ``tangential`` unchanged (frictionless walls).
+    """
+    out = tangential
+    if mu > 0.0:
+        speed = ti.max(ti.abs(tangential) - mu * ti.abs(normal), 0.0)
+        out = speed if tangential > 0.0 else -speed
+    return out
+
+
 @ti.kernel
 def _advance_frame(
     x: _V2,
@@ -286,6 +311,7 @@ def _advance_frame(
     la0: ti.f32,
     gravity: ti.f32,
     padding: ti.i32,
+    wall_mu: ti.f32,
 ):
     """Advance every trajectory by one frame (``substeps`` MLS-MPM steps), record into rec[frame].
 
@@ -366,12 +392,16 @@ def _advance_frame(
                 gv = grid_v[b, i, j] / gm
                 gv[1] += dt * gravity
                 if i <= padding and gv[0] < 0.0:
+                    gv[1] = _coulomb(gv[1], gv[0], wall_mu)
                     gv[0] = 0.0
                 if i >= n_grid - padding and gv[0] > 0.0:
+                    gv[1] = _coulomb(gv[1], gv[0], wall_mu)
                     gv[0] = 0.0
                 if j <= padding and gv[1] < 0.0:
+                    gv[0] = _coulomb(gv[0], gv[1], wall_mu)
                     gv[1] = 0.0
                 if j >= n_grid - padding and gv[1] > 0.0:
+                    gv[0] = _coulomb(gv[0], gv[1], wall_mu)
                     gv[1] = 0.0
                 grid_v[b, i, j] = gv
         # ---- G2P: gather velocity and affine matrix, advect
@@ -421,7 +451,7 @@ def simulate(discs: list[Disc], n_frames: int, cfg: MPMConfig) -> list[np.ndarra
     pos = [np.asarray(d.positions, dtype=np.float32).reshape(-1, 2) for d in discs]
 
     x = np.ascontiguousarray(np.concatenate(pos, axis=0), dtype=np.float32)
-    v = np.zeros((n_p, 2), np.float32)
+    v = np.repeat(np.array([d.velocity for d in discs], np.float32).reshape(n_b, 2), counts, axis=0)
     C = np.zeros((n_p, 2, 2), np.float32)
     F = np.zeros((n_p, 2, 2), np.float32)
     F[:, 0, 0] = 1.0
@@ -450,6 +480,7 @@ def simulate(discs: list[Disc], n_frames: int, cfg: MPMConfig) -> list[np.ndarra
         la0,
         cfg.gravity,
         cfg.padding,
+        cfg.wall_friction,
     )
     _check_frame(rec[0], traj, 0)
     if n_p > 0:

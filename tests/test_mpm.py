@@ -260,6 +260,41 @@ def test_friction_sweep_monotone(runs) -> None:
     assert m[22.5] > 2 * m[45.0]
 
 
+def _sliding_block(mu: float, frames: int = 41) -> np.ndarray:
+    """Horizontal speed (m/s) per frame of an elastic 0.2 x 0.1 block on the floor, pushed at 1 m/s."""
+    dx = CFG.dx
+    xs, ys = np.arange(0.2 + dx / 4, 0.4, dx / 2), np.arange(1.25 * dx, dx + 0.1, dx / 2)
+    block = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2).astype(np.float32)
+    disc = Disc("elastic", 45.0, np.array([0.3, 0.1]), 0.1, block, velocity=(1.0, 0.0))
+    (x,) = simulate([disc], frames, MPMConfig(wall_friction=mu))
+    return np.diff(x[:, :, 0].mean(axis=1)) / CFG.frame_dt
+
+
+def test_wall_friction_slows_a_sliding_block() -> None:
+    free, rough = _sliding_block(0.0), _sliding_block(0.3)
+    # frictionless floor: 1.000 m/s after 0.4 s (measured); nothing slows it
+    assert np.allclose(free, 1.0, atol=1e-3)
+    # mu = 0.3: Coulomb deceleration mu g = 2.94 m/s^2 (measured 1 - 0.395 = 0.605 m/s in 0.2 s,
+    # 2.93 m/s^2), at rest from ~0.34 s (measured -0.004 m/s at 0.39 s)
+    decel = (rough[0] - rough[20]) / 0.2
+    assert decel == pytest.approx(0.3 * -CFG.gravity, rel=0.05)
+    assert abs(rough[-1]) < 0.02
+    assert np.all(np.diff(rough[:30]) < 0)  # slows monotonically until it stops
+
+
+def test_wall_friction_acts_only_in_contact() -> None:
+    # a disc dropped from mid-height: the same positions bit for bit until it reaches the floor
+    disc = make_disc(np.random.default_rng(0), CFG, "sand", (0.5, 0.6), 0.15)
+    (free,) = simulate([disc], 60, CFG)
+    (rough,) = simulate([disc], 60, MPMConfig(wall_friction=0.5))
+    touch = int(np.argmax(free[:, :, 1].min(axis=1) < CFG.bounds[1][0] + 2 * CFG.dx))
+    assert touch > 5
+    assert np.array_equal(free[: touch - 2], rough[: touch - 2])
+    assert not np.array_equal(free[-1], rough[-1])
+    with pytest.raises(ValueError, match="wall_friction"):
+        MPMConfig(wall_friction=-0.1)
+
+
 # ---------------------------------------------------------------------------------------------
 # determinism, batching, compilation
 # ---------------------------------------------------------------------------------------------
