@@ -163,6 +163,45 @@ def test_random_walk_noise_corrects_the_target(dm):
     assert not torch.allclose(g.position, raw["window"][:, -1])
 
 
+def test_random_walk_noise_is_deepminds(dm):
+    """Sanchez-Gonzalez et al.: a random walk on the C velocities (per-step std std / sqrt(C)),
+    integrated into the positions from zero noise at the oldest one, and the target corrected."""
+    n, c, std = 40_000, 3, 1e-3
+    # particles at rest, 1 box apart (no edges but self-loops): every input velocity is pure noise
+    # (float64: float32 would round the noise away at coordinates up to 4e4)
+    base = torch.stack(
+        [torch.arange(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)], 1
+    )
+    window = base[:, None].repeat(1, c + 1, 1)
+    noise = NoiseConfig(kind="random_walk", random_walk_std=std)
+    stats = dm.stats
+    g = build_graph(
+        window,
+        torch.zeros(n, dtype=torch.long),
+        stats,
+        torch.zeros(n, 2, dtype=torch.float64),
+        noise,
+        torch.Generator().manual_seed(0),
+    )
+    vel = (g.x[:, : 2 * c].view(n, c, 2) * stats.vel_std + stats.vel_mean).double()  # newest first
+    for j in range(c):  # slot k = c - j counted from the oldest: variance k std^2 / C
+        expected = std * ((c - j) / c) ** 0.5
+        assert abs(vel[:, j].std().item() / expected - 1) < 0.02, (j, vel[:, j].std().item())
+    # a walk, not independent draws: the newest and the oldest velocity share the first step
+    cov = (vel[:, 0] * vel[:, c - 1]).mean().item()
+    assert abs(cov / (std**2 / c) - 1) < 0.05
+    # the last position's noise: sum over the C velocities of the walk, variance std^2/C sum k^2
+    pos_noise = (g.position - base).double()
+    expected_var = std**2 / c * sum(k * k for k in range(1, c + 1))
+    assert abs(pos_noise.var().item() / expected_var - 1) < 0.03
+    # the corrected target undoes the velocity noise: the step it integrates to from the noisy
+    # state is the true one, x_{t+1} - x_t = 0 (the target is x_{t+1} plus the noise of x_t)
+    nxt, new_velocity = semi_implicit_euler(g.position, g.velocity, g.target)
+    torch.testing.assert_close(new_velocity, torch.zeros_like(base), atol=1e-10, rtol=0)
+    torch.testing.assert_close(nxt, g.position, atol=1e-10, rtol=0)
+    torch.testing.assert_close(g.velocity, vel[:, 0], atol=1e-9, rtol=1e-5)
+
+
 def test_normalisation(dm):
     stats = dm.stats
     a = torch.randn(100, 2) * 1e-3

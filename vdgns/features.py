@@ -74,7 +74,8 @@ class NoiseConfig:
     """Training noise. ``gaussian``: the paper's i.i.d. noise, std ``edge_std`` on the normalised
     edge attributes and ``velocity_std`` on the velocities (per frame, box units), optionally
     ``wall_std`` on the wall distances (the authors' code). ``random_walk``: DeepMind's random walk on
-    the input positions, std ``random_walk_std`` at the last step, with the target corrected.
+    the input velocities (std ``random_walk_std`` at the newest one), integrated into the positions
+    (:func:`random_walk_noise`), with the target corrected so that the model learns to undo it.
     """
 
     kind: str = "gaussian"  # "gaussian" | "random_walk" | "none"
@@ -138,6 +139,20 @@ def edge_attributes(pos: Tensor, edge_index: Tensor) -> Tensor:
     return torch.cat([d.norm(dim=1, keepdim=True), d], dim=1)
 
 
+def random_walk_noise(window: Tensor, std_last_step: float, randn_like=torch.randn_like) -> Tensor:
+    """(N, C + 1, 2) position noise of Sanchez-Gonzalez et al. (2020) for a (N, C + 1, 2) window.
+
+    The C velocities get a random walk: independent steps N(0, (std / sqrt(C))^2), summed from the
+    oldest velocity to the newest, so the velocity noise of slot k (1 = oldest) has variance
+    k std^2 / C and the newest has std ``std_last_step``. The positions integrate that velocity
+    noise, starting from zero noise at the oldest position (learning_to_simulate,
+    ``get_random_walk_noise_for_position_sequence``).
+    """
+    c = window.shape[1] - 1
+    velocity_noise = (randn_like(window[:, 1:]) * (std_last_step / c**0.5)).cumsum(1)
+    return torch.cat([torch.zeros_like(window[:, :1]), velocity_noise.cumsum(1)], dim=1)
+
+
 def build_graph(
     window: Tensor,
     batch: Tensor,
@@ -157,9 +172,7 @@ def build_graph(
         return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
     if noise is not None and noise.kind == "random_walk":
-        c = window.shape[1] - 1
-        step = randn_like(window[:, 1:]) * (noise.random_walk_std / c**0.5)
-        walk = torch.cat([torch.zeros_like(window[:, :1]), step.cumsum(1)], dim=1)
+        walk = random_walk_noise(window, noise.random_walk_std, randn_like)
         window = window + walk
         if target is not None:  # x_{t+1} + n_t - 2 (x_t + n_t) + (x_{t-1} + n_{t-1})
             target = target - walk[:, -1] + walk[:, -2]
