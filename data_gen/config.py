@@ -10,7 +10,10 @@ import yaml
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf" / "data"
 #: Keys that change how a data set is produced, not what it contains (not part of its identity).
-RUN_KEYS = ("out", "jobs", "name")
+RUN_KEYS = ("out", "jobs", "name", "wait")
+#: Keys added to the presets after data sets were made with them, with the value that reproduces
+#: those data sets (a file whose stored config lacks the key was made with this value).
+ADDED_KEYS: dict[str, object] = {"solver.wall_friction": 0.0}
 
 
 class ConfigError(ValueError):

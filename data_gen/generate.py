@@ -6,27 +6,40 @@ chunks that exist, ``--shard I/N`` makes every N-th chunk, and the merge joins t
 split into ``<out>/<split>.h5`` (written to a ``.partial`` file, then renamed), so a killed run
 never leaves a file that looks complete. Every trajectory has its own seed, derived from the
 preset seed, the split and its index: the result does not depend on chunking, jobs or shards.
+
+One writer per folder: a run (and ``--merge``) holds an exclusive ``flock`` on ``<out>/.lock`` for
+its whole length, shards of one job array share it, and every chunk is made under a lock of its
+own, so two shards never write the same part. The OS releases the locks when a process dies, so
+a killed run never leaves a stale one. A trajectory that cannot be a simulation (see
+:func:`vdgns.schema.check_positions`) is never written.
 """
 
 from __future__ import annotations
 
+import copy
+import fcntl
 import json
 import os
 import shutil
+import socket
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from data_gen.config import identity
+from data_gen.config import ADDED_KEYS, identity
 from vdgns import schema
-from vdgns.stats import dataset_statistics, file_sha256
+from vdgns.schema import file_sha256
+from vdgns.stats import dataset_statistics
 from vdgns.version import code_version
 
 PARTS = ".parts"
 PART_FORMAT = "vdgns-part"
+LOCK_FILE = ".lock"
 
 
 class GenerationError(RuntimeError):
@@ -72,6 +85,11 @@ def plan(cfg: dict) -> dict[str, list[Spec]]:
     return specs
 
 
+def split_solver(cfg: dict, split: str) -> dict:
+    """The solver settings of ``split``: ``solver`` updated by the split's own ``solver`` entry."""
+    return {**cfg["solver"], **(cfg["splits"][split].get("solver") or {})}
+
+
 def chunks(cfg: dict) -> list[tuple[str, int, list[Spec]]]:
     size = int(cfg["chunk_size"])
     out = []
@@ -89,14 +107,120 @@ def _config_json(cfg: dict) -> str:
     return json.dumps(identity(cfg), sort_keys=True)
 
 
+# --------------------------------------------------------------------------- locks
+
+#: Folder locks this process holds: reentrant, so ``generate`` can call ``merge`` under its own.
+_HELD: dict[str, int] = {}
+
+
+def _holder(path: Path) -> str:
+    """Who holds the lock file ``path``, from what it wrote there."""
+    try:
+        info = json.loads(path.read_text())
+        return f"pid {info['pid']} on {info['host']}, {info['what']}"
+    except (OSError, ValueError, KeyError):
+        return "a process that has not written its pid yet"
+
+
+@contextmanager
+def output_lock(out: Path, what: str, shared: bool = False, wait: bool = False):
+    """Hold ``<out>/.lock``: exclusive for a whole run or a merge, shared among shards.
+
+    Another holder makes this stop at once with a :class:`GenerationError` that names the folder
+    and the holder, or with ``wait`` says so and waits for it. ``flock`` locks die with their
+    process: a killed run leaves no stale lock.
+    """
+    key = str(out.resolve())
+    if key in _HELD:
+        yield
+        return
+    path = out / LOCK_FILE
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise GenerationError(
+            f"cannot write to the output folder {out} ({e.strerror}): choose another with "
+            f"`--out DIR` (or out=DIR), or fix its permissions"
+        ) from None
+    mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+    try:
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(path)
+            if not wait:
+                raise GenerationError(
+                    f"another generator is writing {out} ({holder}; lock {path}): let it finish, "
+                    f"or run again with --wait to start when it ends"
+                ) from None
+            print(
+                f"waiting for the generator writing {out} ({holder}) ...",
+                file=sys.stderr,
+                flush=True,
+            )
+            fcntl.flock(fd, mode)
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        _HELD[key] = fd
+        try:
+            yield
+        finally:
+            del _HELD[key]
+            if not shared:
+                os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+@contextmanager
+def chunk_lock(part: Path):
+    """Hold the lock of one part file while it is made (blocks while another writer makes it)."""
+    fd = os.open(part.with_name(part.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _remove_if_stale(partial: Path) -> None:
+    """Delete ``partial`` unless a writer holds its chunk (then it is being written, not stale)."""
+    fd = os.open(
+        partial.with_name(partial.name.removesuffix(".partial") + ".lock"),
+        os.O_RDWR | os.O_CREAT,
+        0o644,
+    )
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        partial.unlink(missing_ok=True)  # under the chunk's lock: no writer can start meanwhile
+    except BlockingIOError:
+        pass
+    finally:
+        os.close(fd)
+
+
 # --------------------------------------------------------------------------- one chunk (a worker)
 
 
 def make_chunk(cfg: dict, split: str, chunk: int, specs: list[Spec], out: Path) -> list[int]:
-    """Simulate and render the trajectories ``specs``; write their part file. Returns particle counts."""
+    """Simulate and render the trajectories ``specs``; write their part file. Returns particle counts.
+
+    Made under the chunk's lock: when another shard made the part meanwhile, it is kept as it is.
+    """
+    path = part_path(out, split, chunk)
+    with chunk_lock(path):
+        if path.exists():
+            with h5py.File(path, "r") as f:
+                return [f[k]["position"].shape[1] for k in f]
+        return _make_chunk(cfg, split, chunk, specs, path)
+
+
+def _make_chunk(cfg: dict, split: str, chunk: int, specs: list[Spec], path: Path) -> list[int]:
     from data_gen import mpm, render
 
-    solver = mpm.MPMConfig(**cfg["solver"])
+    solver = mpm.MPMConfig(**split_solver(cfg, split))
     vc = cfg["video"]
     backgrounds = _backgrounds(vc["backgrounds"], vc["size"])
     discs, styles = [], []
@@ -113,7 +237,14 @@ def make_chunk(cfg: dict, split: str, chunk: int, specs: list[Spec], out: Path) 
             f"{s.friction_angle}, seed {s.seed}) went unstable at frame {e.frame}: NaN or a particle "
             f"outside the box. Try a smaller solver.dt_factor or another seed."
         ) from e
-    path = part_path(out, split, chunk)
+    for s, pos in zip(specs, positions):
+        problem = schema.check_positions(pos)
+        if problem:
+            raise GenerationError(
+                f"trajectory {s.index} of split {split!r} (material {s.material}, friction angle "
+                f"{s.friction_angle}, seed {s.seed}) {problem}: that is not a simulation, so it "
+                f"was not written. Check the solver settings (gravity, dt_factor) of the preset"
+            )
     tmp = path.with_name(path.name + ".partial")
     with h5py.File(tmp, "w") as f:
         f.attrs.update(format=PART_FORMAT, config=_config_json(cfg), split=split, chunk=chunk)
@@ -179,7 +310,7 @@ def check_output(out: Path) -> None:
     """Fail early, with the fix, when ``out`` cannot be written."""
     try:
         (out / PARTS).mkdir(parents=True, exist_ok=True)
-        probe = out / PARTS / ".write-test"
+        probe = out / PARTS / f".write-test-{os.getpid()}"
         probe.write_text("ok")
         probe.unlink()
     except OSError as e:
@@ -201,13 +332,32 @@ def check_existing(cfg: dict, out: Path, split: str) -> bool:
             f"{path} already exists and is not a complete data file of this version ({e}). "
             f"Move or delete it, or choose another output folder with --out."
         ) from None
-    if info.config != identity(cfg):
-        diff = sorted(_diff(info.config, identity(cfg)))
+    made, want = split_identity(info.config, split), split_identity(identity(cfg), split)
+    if made != want:
+        diff = sorted(_diff(made, want))
         raise GenerationError(
             f"{path} already exists and was made with another config (differs in: {', '.join(diff)}). "
             f"Nothing was overwritten: delete it or choose another output folder with --out."
         )
     return True
+
+
+def split_identity(config: dict, split: str) -> dict:
+    """What decides the content of ``split``'s file: the config with only that split's entry.
+
+    Keys added to the presets after a file was made count with the value that reproduces the
+    old behaviour (:data:`data_gen.config.ADDED_KEYS`), so adding a split (``val``) or an option
+    at its neutral value to a preset keeps the existing files valid, bytes and hashes unchanged.
+    """
+    out = copy.deepcopy(config)
+    for dotted, value in ADDED_KEYS.items():
+        node = out
+        *parents, leaf = dotted.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node.setdefault(leaf, value)
+    out["splits"] = {split: out.get("splits", {}).get(split)}
+    return out
 
 
 def _diff(a, b, prefix=""):
@@ -223,7 +373,7 @@ def _check_parts(cfg: dict, out: Path) -> set[tuple[str, int]]:
     done = set()
     want = _config_json(cfg)
     for p in sorted((out / PARTS).glob("*.partial")):
-        p.unlink()
+        _remove_if_stale(p)  # a shard beside this run may be writing it
     for p in sorted((out / PARTS).glob("*.h5")):
         try:
             with h5py.File(p, "r") as f:
@@ -243,11 +393,20 @@ def _check_parts(cfg: dict, out: Path) -> set[tuple[str, int]]:
 
 
 def generate(cfg: dict, shard: tuple[int, int] | None = None, progress: bool = True) -> dict:
-    """Make every missing chunk of this shard; merge and write metadata unless sharded."""
-    from tqdm import tqdm
+    """Make every missing chunk of this shard; merge and write metadata unless sharded.
 
+    Holds the folder's lock (:func:`output_lock`, shared among shards) for the whole run.
+    """
     out = Path(cfg["out"])
     check_output(out)
+    what = f"python -m data_gen --shard {shard[0]}/{shard[1]}" if shard else "python -m data_gen"
+    with output_lock(out, what, shared=shard is not None, wait=cfg["wait"]):
+        return _generate(cfg, out, shard, progress)
+
+
+def _generate(cfg: dict, out: Path, shard: tuple[int, int] | None, progress: bool) -> dict:
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
     finished = {s for s in cfg["splits"] if check_existing(cfg, out, s)}
     done = _check_parts(cfg, out)
@@ -287,8 +446,14 @@ def generate(cfg: dict, shard: tuple[int, int] | None = None, progress: bool = T
 
 
 def merge(cfg: dict) -> dict:
-    """Join the part files of every split into ``<split>.h5`` and write ``metadata.json``."""
+    """Join the part files of every split into ``<split>.h5`` and write ``metadata.json``
+    (under the folder's exclusive lock: no shard may be writing)."""
     out = Path(cfg["out"])
+    with output_lock(out, "python -m data_gen --merge", wait=cfg["wait"]):
+        return _merge(cfg, out)
+
+
+def _merge(cfg: dict, out: Path) -> dict:
     done = _check_parts(cfg, out) if (out / PARTS).exists() else set()
     all_chunks = chunks(cfg)
     files = {}
@@ -334,7 +499,7 @@ def write_metadata(cfg: dict) -> dict:
     train = schema.split_path(out, "train")
     with h5py.File(train, "r") as f:
         stats = dataset_statistics(
-            (f[name]["position"][()] for name in f),
+            (schema.read(f[name]["position"]) for name in f),
             solver.bounds,
             st["radius"],
             st["history"],
@@ -348,16 +513,11 @@ def write_metadata(cfg: dict) -> dict:
             n = int(f.attrs["n_trajectories"])
         splits[split] = {"file": path.name, "n_trajectories": n, "sha256": file_sha256(path)}
     ident = identity(cfg)
-    dataset_hash = json.dumps(
-        {"config": ident, "files": {s: v["sha256"] for s, v in splits.items()}}, sort_keys=True
-    )
-    import hashlib
-
     meta = {
         "format": schema.FORMAT,
         "schema_version": schema.SCHEMA_VERSION,
         "preset": cfg["name"],
-        "dataset_hash": hashlib.sha256(dataset_hash.encode()).hexdigest()[:16],
+        "dataset_hash": schema.dataset_hash(ident, {s: v["sha256"] for s, v in splits.items()}),
         "code_version": code_version(),
         "bounds": [list(b) for b in solver.bounds],
         "sequence_length": cfg["n_frames"],

@@ -86,7 +86,7 @@ def test_metadata(tiny_data):
     )
     np.testing.assert_allclose(meta["acc_std"], acc.std(0), rtol=1e-6)
     assert 0 < meta["edge_mean"][0] < 0.12  # mean edge length within R
-    assert set(meta["splits"]) == {"train", "test", "sweep"}
+    assert set(meta["splits"]) == {"train", "val", "test", "sweep"}
 
 
 def test_shards_and_merge_equal_single_run(tiny_data, tmp_path):
@@ -189,6 +189,52 @@ def test_existing_file_of_another_schema_or_config(tiny_data, tmp_path):
     with pytest.raises(GenerationError, match="another config \\(differs in: seed\\)"):
         generate(tiny_config(other, "seed=5"), progress=False)
     assert schema.validate(other / "test.h5")
+
+
+def _sha(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_val_split_added_to_a_folder_made_before_it(tmp_path):
+    """A folder made before the presets had ``val`` (and ``solver.wall_friction``): the data
+    module names the fix, and ``make data`` adds val.h5 leaving the other files byte for byte."""
+    from vdgns.data import DataError, VideoStateDataModule
+
+    out = tmp_path / "old"
+    small = ["splits.train.per_material=1", "splits.test.per_material=1", "splits.sweep.n_angles=1"]
+    cfg = tiny_config(out, *small, "splits.val.per_material=2")
+    old = json.loads(json.dumps(cfg))
+    del old["splits"]["val"], old["solver"]["wall_friction"]  # the presets before the change
+    generate(old, progress=False)
+    before = {
+        s: (_sha(out / f"{s}.h5"), (out / f"{s}.h5").stat().st_mtime_ns) for s in old["splits"]
+    }
+    meta_before = json.loads((out / "metadata.json").read_text())
+    dm = VideoStateDataModule(root=str(out))
+    with pytest.raises(
+        DataError, match=r"val.h5 is missing: .*`python -m data_gen --preset tiny --out "
+    ):
+        dm.dataset("val")
+
+    generate(cfg, progress=False)  # = make data on that folder
+    for s, (sha, mtime) in before.items():
+        assert (_sha(out / f"{s}.h5"), (out / f"{s}.h5").stat().st_mtime_ns) == (sha, mtime)
+    meta = json.loads((out / "metadata.json").read_text())
+    assert set(meta["splits"]) == {"train", "test", "sweep", "val"}
+    for s in before:
+        assert meta["splits"][s]["sha256"] == meta_before["splits"][s]["sha256"] == before[s][0]
+    assert meta["dataset_hash"] != meta_before["dataset_hash"]  # the data set did change
+    assert meta["acc_std"] == meta_before["acc_std"]  # statistics: still the training split's
+    val = schema.validate(out / "val.h5")
+    assert val.materials == [m for m in load_preset("tiny")["materials"] for _ in range(2)]
+    seeds = {s: {s2.seed for s2 in specs} for s, specs in plan(cfg).items()}
+    assert not seeds["val"] & (seeds["train"] | seeds["test"] | seeds["sweep"])
+    assert VideoStateDataModule(root=str(out)).dataset("val").n_traj == 8
+    # the solver option changes what a file holds: an existing file is then never reused
+    with pytest.raises(GenerationError, match="differs in: solver.wall_friction"):
+        generate(tiny_config(out, *small, "solver.wall_friction=0.5"), progress=False)
 
 
 def test_unstable_trajectory_fails_loudly(tmp_path):

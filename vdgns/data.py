@@ -94,7 +94,7 @@ class StateDataset(Dataset):
             raise DataError(
                 f"video_frames={video_frames}: the videos of {self.path} have {self.info.n_video_frames} frames"
             )
-        self._check_finite()
+        self._check_positions()
         # candidate videos of every trajectory: same material (and another trajectory for "other")
         self.candidates: list[np.ndarray] = []
         for k in range(self.n_traj):
@@ -117,14 +117,16 @@ class StateDataset(Dataset):
             except ValueError as e:
                 raise DataError(str(e)) from None
 
-    def _check_finite(self) -> None:
-        """Positions with NaN or inf would poison training silently: refuse them, naming the trajectory."""
+    def _check_positions(self) -> None:
+        """Positions that are not a simulation (NaN or inf, every particle at the origin, no
+        motion at all: :func:`vdgns.schema.check_positions`) would poison training silently:
+        refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums."""
         with h5py.File(self.path, "r") as f:
             for name in self.names:
-                if not np.isfinite(f[name]["position"][()]).all():
+                problem = schema.check_positions(schema.read(f[name]["position"]))
+                if problem:
                     raise DataError(
-                        f"{self.path}: trajectory {name} has non-finite positions (NaN or inf); "
-                        f"{schema.REGENERATE}"
+                        f"{self.path}: trajectory {name} {problem}; {schema.REGENERATE}"
                     )
 
     def __len__(self) -> int:
@@ -159,13 +161,13 @@ class StateDataset(Dataset):
 
     def read_window(self, k: int, t: int) -> np.ndarray:
         """Positions x_{t-C} .. x_{t+1}: (C + 2, N, 2) float32."""
-        return self.file[self.names[k]]["position"][t - self.history : t + 2]
+        return schema.read(self.file[self.names[k]]["position"], np.s_[t - self.history : t + 2])
 
     def read_video(self, k: int, style_seed: int | None = None) -> np.ndarray:
         """Video of trajectory ``k``: as stored, or re-rendered with the style drawn from
         ``style_seed`` (only where the dataset re-renders, see ``appearance``)."""
         if style_seed is None or self.restyler is None:
-            return self.file[self.names[k]]["video"][: self.video_frames]
+            return schema.read(self.file[self.names[k]]["video"], np.s_[: self.video_frames])
         group = self.file[self.names[k]]
         style = self.restyler.draw(np.random.default_rng(style_seed))
         return self.restyler.render(k, group, style)
@@ -299,6 +301,8 @@ class VideoStateDataModule(L.LightningDataModule):
         val_state_stride: validate on every n-th state to keep validation cheap.
         num_workers: DataLoader worker processes (each opens its own HDF5 handle).
         seed: seed of shuffling and pairing.
+        verify: check every file against the sha256 that ``metadata.json`` records (once per
+            file version, cached: :func:`vdgns.schema.verify_files`); ``False`` trusts it unread.
     """
 
     def __init__(
@@ -316,6 +320,7 @@ class VideoStateDataModule(L.LightningDataModule):
         val_state_stride: int = 10,
         num_workers: int = 0,
         seed: int = 0,
+        verify: bool = True,
     ) -> None:
         super().__init__()
         if pairing not in PAIRINGS:
@@ -335,6 +340,9 @@ class VideoStateDataModule(L.LightningDataModule):
                 f"data.appearance.kind={self.appearance.kind!r}: choose one of {KINDS}"
             )
         self.metadata = schema.load_metadata(self.root)
+        #: the files' verified identity; ``dataset_hash`` is what runs record
+        self.verification = schema.verify_files(self.root, self.metadata, skip=not verify)
+        self.dataset_hash = self.verification.dataset_hash
         self.stats = Stats.from_metadata(self.metadata, radius)
         self._stats_device: dict = {}
         self.datasets: dict[str, StateDataset] = {}

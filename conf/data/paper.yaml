@@ -16,6 +16,7 @@ solver:                  # 2-D MLS-MPM (data_gen/mpm.py), taichi_elements consti
   gravity: -9.8
   particles_per_cell: 4.0
   r_min: 0.1             # smallest disc radius (redraw the centre otherwise)
+  wall_friction: 0.0     # Coulomb coefficient mu of the walls (0: frictionless slip walls)
 video:
   stride: 5              # render every 5th frame: 20 fps, 80 frames over 4 s
   size: 64
@@ -24,8 +25,11 @@ video:
   backgrounds: null      # null: the 10 photos in data_gen/backgrounds; or a folder of your own images
 splits:
   train: {per_material: 30, friction_angle: 45.0}
+  val: {per_material: 6, friction_angle: 45.0}    # validation and checkpoint selection (own seeds)
   test: {per_material: 30, friction_angle: 45.0}
-  sweep: {material: sand, angle_start: 0.0, angle_stop: 45.0, n_angles: 15, per_angle: 4}
+  sweep:                 # sand over friction angles, on a rough floor (docs/results.md, "Friction sweep"):
+    {material: sand, angle_start: 0.0, angle_stop: 45.0, n_angles: 15, per_angle: 4,
+     solver: {wall_friction: 1.0}}   # mu = tan 45 deg: the floor never slides before the sand yields
 stats:                   # normalisation statistics written to metadata.json (training split only)
   first_frame: 100       # the first second is excluded from targets and evaluation
   history: 3             # C past velocities
@@ -34,3 +38,4 @@ stats:                   # normalisation statistics written to metadata.json (tr
 chunk_size: 8            # trajectories per solver launch and per resumable part file
 arch: cpu                # Taichi backend: cpu (bit-for-bit reproducible) or cuda
 jobs: 2                  # worker processes (each runs Taichi single-threaded: bit-for-bit reproducible)
+wait: false              # another generator writing the same folder: false = stop at once, true = wait for it

@@ -51,6 +51,10 @@ trainer:
     - class_path: vdgns.callbacks.Silhouette        # Figure 1 bottom-left (VDGNS)
       init_args:
         lengths: [5, 10, 20, 40, 80]
+    - class_path: vdgns.callbacks.EncodingProbe     # P of unseen videos (VDGNS): classifiers
+      init_args:                                    # fitted on train videos' P, scored on test's
+        k: 5                      # neighbours of the k-NN vote
+        C: 1.0                    # inverse L2 strength of the logistic regression on standardised P
     - class_path: vdgns.callbacks.Linearity         # Figure 1 bottom-middle (VDGNS)
       init_args:
         n_interp: 10
@@ -72,8 +76,9 @@ data:
     edge_std: 0.05
     velocity_std: 0.002
     wall_std: 0.0
-  val_split: test
+  val_split: val              # val/* and checkpoint selection on a split of its own, not on test
   val_state_stride: 10
   num_workers: 0
+  verify: true                # check each file's sha256 against metadata.json (cached per file version)
 mlflow:
   experiment: vdgns

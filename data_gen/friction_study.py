@@ -1,0 +1,104 @@
+"""How the final shape of sand depends on its friction angle, with and without wall friction.
+
+Simulates the ``sweep`` split of a preset (the same discs and seeds as ``make data``, no
+rendering) once per wall-friction coefficient and prints, per friction angle, the final width of
+the sand (x extent at the last frame) and its end speed (mean particle speed over the last
+10 frames, box units per frame, as the GNS sees it)::
+
+    python -m data_gen.friction_study --preset paper --wall-friction 0 0.5 [--paired]
+
+The table (Markdown) goes to stdout; ``--json FILE`` also writes the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from data_gen import mpm
+from data_gen.config import apply_overrides, load_preset
+from data_gen.generate import plan, split_solver
+
+
+def sweep_shapes(
+    cfg: dict, wall_friction: float, split: str = "sweep", paired: bool = False
+) -> dict[str, np.ndarray]:
+    """Per trajectory of ``split``: friction angle, final width, height and end speed (solver only).
+
+    ``paired``: every angle gets the same discs (those of the split's first angle), so that the
+    differences between angles come from the angle alone, not from the disc sizes.
+    """
+    specs = plan(cfg)[split]
+    solver_cfg = split_solver(cfg, split)
+    solver_cfg["wall_friction"] = float(wall_friction)
+    solver = mpm.MPMConfig(**solver_cfg)
+    discs = [
+        mpm.sample_disc(np.random.default_rng(s.seed), solver, s.material, s.friction_angle)
+        for s in specs
+    ]
+    if paired:
+        per_angle = int(cfg["splits"][split]["per_angle"])
+        discs = [
+            mpm.Disc(d.material, s.friction_angle, d.centre, d.radius, d.positions)
+            for s, d in zip(specs, discs[:per_angle] * (len(specs) // per_angle))
+        ]
+    positions = mpm.simulate(discs, cfg["n_frames"], solver)
+    width = np.array([p[-1, :, 0].max() - p[-1, :, 0].min() for p in positions])
+    speed = np.array([np.linalg.norm(np.diff(p[-11:], axis=0), axis=-1).mean() for p in positions])
+    height = np.array([p[-1, :, 1].max() - solver.bounds[1][0] for p in positions])
+    angle = np.array([s.friction_angle for s in specs])
+    return {"angle": angle, "width": width, "height": height, "speed": speed}
+
+
+def table(results: dict[float, dict[str, np.ndarray]]) -> str:
+    """Markdown: one row per friction angle, width / height / end speed (mean over its discs) per mu."""
+    mus = list(results)
+    angles = np.unique(results[mus[0]]["angle"])
+    head = "| friction angle [deg] | " + " | ".join(
+        f"width, height, end speed (mu = {mu:g})" for mu in mus
+    )
+    lines = [head + " |", "| --- |" + " --- |" * len(mus)]
+    for a in angles:
+        cells = []
+        for mu in mus:
+            r = results[mu]
+            sel = r["angle"] == a
+            cells.append(
+                f"{r['width'][sel].mean():.3f}, {r['height'][sel].mean():.3f}, "
+                f"{r['speed'][sel].mean():.1e}"
+            )
+        lines.append(f"| {a:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--wall-friction", type=float, nargs="+", default=[0.0, 0.5])
+    p.add_argument("--split", default="sweep")
+    p.add_argument("--paired", action="store_true", help="the same discs at every angle")
+    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
+    p.add_argument("overrides", nargs="*", help="preset overrides key=value")
+    a = p.parse_args(argv)
+    cfg = apply_overrides(load_preset(a.preset), a.overrides)
+    mpm.init_taichi(cfg.get("arch", "cpu"))
+    results = {}
+    for mu in a.wall_friction:
+        t0 = time.perf_counter()
+        results[mu] = sweep_shapes(cfg, mu, a.split, a.paired)
+        print(f"mu = {mu:g}: {len(results[mu]['angle'])} trajectories in "
+              f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
+    print(table(results))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(
+                {str(mu): {k: v.tolist() for k, v in r.items()} for mu, r in results.items()}, f
+            )
+    return results
+
+
+if __name__ == "__main__":
+    main()
