@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import mlflow
+import numpy as np
 import pytest
 import yaml
 
@@ -45,10 +46,13 @@ FAST = [
     {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [80], "split": "train"}},
     {"class_path": "vdgns.callbacks.Linearity", "init_args": {"n_interp": 3, "n_states": 1}},
     {"class_path": "vdgns.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
+    {"class_path": "vdgns.callbacks.EncodingProbe", "init_args": {"k": 3, "every_n_epochs": 1}},
 ]
 FIGURES = ["noise", "rollout", "latent", "silhouette", "linearity", "friction", "figure1"]
+FIGURES += ["friction_pc1"]
 JSONS = ["one_step", "rollout", "noise", "latent", "silhouette", "linearity", "friction"]
-VIDEO_ONLY = {"latent", "silhouette", "linearity"}
+JSONS += ["encoding"]
+VIDEO_ONLY = {"latent", "silhouette", "linearity", "encoding", "friction_pc1"}
 
 
 @pytest.fixture(scope="module")
@@ -120,8 +124,13 @@ def test_fit_logs_every_result(model, store, tmp_path):
             keys.append(f"eval/encoding_variance/{m}")
     if video:
         keys += ["eval/silhouette", "eval/linearity_r2_min", "eval/latent_explained_variance/pc1"]
+        keys += ["eval/linearity_r2_centred_mean"]
+        keys += [f"eval/encoding/{k}" for k in callbacks.ENCODING_METRICS]
+        keys += [f"eval/encoding/confusion/{m}/{n}" for m in MATERIALS for n in MATERIALS]
+        keys += ["eval/friction_pc1_spearman", "eval/friction_pc1_spearman_own"]
     assert not set(keys) - set(metrics), set(keys) - set(metrics)
     assert video == ("eval/silhouette" in metrics)
+    assert video == any(k.startswith("eval/encoding/") or "pc1" in k for k in metrics)
 
     def steps(key):
         return [m.step for m in client.get_metric_history(run_id, key)]
@@ -132,6 +141,7 @@ def test_fit_logs_every_result(model, store, tmp_path):
     if video:
         assert sorted(steps("eval/silhouette")) == [5, 20, 80]  # step = frames
         assert steps("eval/silhouette_train") == [80]
+        assert len(steps("eval/encoding/linear_acc_test")) == 2  # every_n_epochs=1, and test
     noise = client.get_metric_history(run_id, "eval/noise_increase/water")
     assert noise[0].value == 0.0
 
@@ -141,6 +151,9 @@ def test_fit_logs_every_result(model, store, tmp_path):
     for m in MATERIALS:
         row = one[m]
         assert {"mean", "std", "ci95", "count"} <= set(row) and row["count"] > 0
+        # the interval of the mean: a bootstrap over the test trajectories of the material
+        assert row["ci_low"] <= row["mean"] <= row["ci_high"]
+        assert row["n_trajectories"] == len(row["trajectories"]["id"]) >= 2
         assert row["mean"] == pytest.approx(metrics[f"eval/one_step_mse/{m}"])
         assert ("encoding_variance" in row) == video
     roll = load_json(client, run_id, "evaluation/rollout.json", tmp_path)
@@ -155,6 +168,67 @@ def test_fit_logs_every_result(model, store, tmp_path):
     assert friction["angles"] == [0.0, 22.5, 45.0] and ("points_2d" in friction) == video
     table = Path(client.download_artifacts(run_id, "evaluation/table1.md", str(tmp_path)))
     assert "| water |" in table.read_text() and "95% CI" in table.read_text()
+
+
+def test_encoding_probe_logs_what_the_encodings_give(store, tmp_path):
+    """The logged probe is the metric function on the run's own train and test encodings (the
+    latent JSONs of the same evaluation), and the sweep's rank correlation likewise."""
+    from vdgns import metrics as M
+
+    client = mlflow.MlflowClient(tracking_uri=store["uri"])
+    run_id = store["runs"]["vdgns"]
+    logged = client.get_run(run_id).data.metrics
+    test = load_json(client, run_id, "evaluation/latent.json", tmp_path)
+    train = load_json(client, run_id, "evaluation/latent_train.json", tmp_path)
+    expect = M.encoding_probe(
+        train["encodings"], train["materials"], test["encodings"], test["materials"], k=3
+    )
+    for name in callbacks.ENCODING_METRICS:
+        assert logged[f"eval/encoding/{name}"] == pytest.approx(expect[name], abs=1e-9), name
+    assert logged["eval/encoding/chance"] == 0.25  # tiny test split: 2 videos per material
+    for m in MATERIALS:  # each row of the confusion: shares of that material's test videos
+        row = [logged[f"eval/encoding/confusion/{m}/{n}"] for n in MATERIALS]
+        assert sum(row) == pytest.approx(1.0) and all(0 <= v <= 1 for v in row)
+    probe = load_json(client, run_id, "evaluation/encoding.json", tmp_path)
+    assert probe["fit_split"] == "train" and probe["eval_split"] == "test"
+    assert probe["n_train"] == 12 and probe["n_test"] == 8 and probe["k"] == 3
+    assert probe["trajectories"] == test["trajectories"] and probe["true"] == test["materials"]
+    assert probe["predicted"] == expect["predicted"]
+    assert probe["confusion"] == expect["confusion"].tolist()
+    md = Path(client.download_artifacts(run_id, "evaluation/encoding.md", str(tmp_path)))
+    assert "fitted on the 12 train videos' P, scored on the 8 test videos' P" in md.read_text()
+
+    friction = load_json(client, run_id, "evaluation/friction.json", tmp_path)
+    c = M.friction_pc1_correlation(
+        friction["encodings"], friction["video_angles"], test["encodings"], test["materials"]
+    )
+    assert friction["pc1"]["rho"] == pytest.approx(c["rho"], nan_ok=True)
+    assert friction["pc1"]["pc1"] == pytest.approx(c["pc1"].tolist())
+    if np.isfinite(c["rho"]):
+        assert logged["eval/friction_pc1_spearman"] == pytest.approx(c["rho"])
+
+
+def test_compare_shows_the_encoding_rows(store, capsys):
+    from vdgns import compare
+
+    uri, runs = store["uri"], store["runs"]
+    cmp_id = compare.main(
+        ["--vdgns", runs["vdgns"], "--baseline", runs["baseline"], "--tracking-uri", uri]
+    )
+    out = capsys.readouterr().out
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    acc = client.get_run(runs["vdgns"]).data.metrics["eval/encoding/linear_acc_test"]
+    assert f"| linear probe accuracy, test videos | {acc:.3g} | n/a |" in out
+    assert "| k-NN accuracy, test videos |" in out and "| silhouette, training videos |" in out
+    run = client.get_run(cmp_id)
+    assert run.data.metrics["compare/encoding_linear_acc_test"] == pytest.approx(acc)
+    arts = {a.path for a in client.list_artifacts(cmp_id, "comparison")}
+    assert "comparison/encoding.md" in arts
+    payload = json.loads(
+        Path(client.download_artifacts(cmp_id, "comparison/comparison.json")).read_text()
+    )
+    row = payload["encoding"]["eval/encoding/linear_acc_test"]
+    assert row == {"vdgns": pytest.approx(acc), "baseline": None}
 
 
 def test_evaluate_reruns_into_the_same_run(store, capsys):
@@ -206,7 +280,7 @@ def test_preset_callbacks():
     paper = {type(cb).__name__: cb for cb in callbacks.default_callbacks("paper")}
     tiny = {type(cb).__name__: cb for cb in callbacks.default_callbacks("tiny")}
     names = ["OneStepMSE", "Rollout", "NoiseRobustness", "LatentSpace", "Silhouette"]
-    names += ["Linearity", "FrictionSweep", "Figure1"]
+    names += ["EncodingProbe", "Linearity", "FrictionSweep", "Figure1"]
     assert list(paper) == list(tiny) == names
     assert paper["OneStepMSE"].state_stride == 1 and paper["Rollout"].steps == 300
     assert paper["Rollout"].max_trajectories is None and paper["Linearity"].n_interp == 10
@@ -226,6 +300,9 @@ def test_preset_callbacks():
         callbacks.default_callbacks("huge")
     with pytest.raises(ValueError, match=r"split='sweep': choose one of \('test', 'train'\)"):
         callbacks.Silhouette(split="sweep")
+    assert paper["EncodingProbe"].k == 5 and paper["EncodingProbe"].C == 1.0
+    with pytest.raises(ValueError, match="EncodingProbe: k=0 must be >= 1"):
+        callbacks.EncodingProbe(k=0)
 
 
 def test_a_failing_result_does_not_stop_the_others(tiny_data):

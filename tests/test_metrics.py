@@ -69,8 +69,11 @@ def test_summarise_rollouts_leaves_out_and_counts_diverged() -> None:
     assert list(s) == ["water", "sand"]
     np.testing.assert_allclose(s["water"]["mean"], [0.0, 2.0, 3.0])
     np.testing.assert_allclose(s["water"]["std"], [0.0, np.sqrt(2), np.sqrt(2)])
-    half = stats.t.ppf(0.975, 1) * np.sqrt(2) / np.sqrt(2)
-    np.testing.assert_allclose(s["water"]["ci95"], [0.0, half, half])
+    # bootstrap over the two kept rollouts: the resampled mean is 1, 2 or 3 at t = 1 (P 1/4,
+    # 1/2, 1/4), so the 95 % interval runs from the lowest to the highest
+    np.testing.assert_allclose(s["water"]["ci_low"], [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(s["water"]["ci_high"], [0.0, 3.0, 4.0])
+    np.testing.assert_allclose(s["water"]["ci95"], [0.0, 1.0, 1.0])
     assert (s["water"]["count"], s["water"]["n_diverged"]) == (2, 1)
     assert (s["sand"]["count"], s["sand"]["n_diverged"]) == (1, 1)
     np.testing.assert_allclose(s["sand"]["mean"], [1.0, 1.0, 1.0])
@@ -83,6 +86,94 @@ def test_summarise_rollouts_all_diverged_gives_nan() -> None:
     s = M.summarise_rollouts(np.full((2, 4), np.inf), ["elastic", "elastic"])
     assert s["elastic"]["count"] == 0 and s["elastic"]["n_diverged"] == 2
     assert np.isnan(s["elastic"]["mean"]).all()
+
+
+# --------------------------------------------------------------------------- intervals
+
+
+def _correlated_states(rng, n_traj: int = 30, n_states: int = 296, between: float = 1.0):
+    """Per-state values of ``n_traj`` trajectories: a level per trajectory (std ``between``),
+    then an AR(1) walk around it (consecutive frames, correlation 0.95); true mean 0."""
+    level = between * rng.standard_normal(n_traj)
+    eps = 0.3 * rng.standard_normal((n_traj, n_states))
+    x = np.empty_like(eps)
+    x[:, 0] = eps[:, 0]
+    for t in range(1, n_states):
+        x[:, t] = 0.95 * x[:, t - 1] + eps[:, t]
+    return (level[:, None] + x).ravel(), np.repeat(np.arange(n_traj), n_states)
+
+
+def test_trajectory_bootstrap_is_wider_than_iid_and_covers_the_mean() -> None:
+    rng = np.random.default_rng(0)
+    covered_boot = covered_iid = 0
+    widths = []
+    n_rep = 200
+    for rep in range(n_rep):
+        values, groups = _correlated_states(rng)
+        lo, hi = M.bootstrap_mean_ci(values, groups, n_resamples=1000, seed=rep)
+        half = M.ci95_halfwidth(values.std(ddof=1), values.size)
+        widths.append((hi - lo) / (2 * half))
+        covered_boot += lo <= 0.0 <= hi
+        covered_iid += abs(values.mean()) <= half
+    # 8880 states of 30 trajectories: the i.i.d. interval is too narrow (median ratio of the
+    # widths measured 12.9)
+    assert np.median(widths) > 8
+    # 200 repetitions: a 95 % interval covers 190 +- 3 times; measured 0.945 for the bootstrap
+    # over trajectories, 0.16 for the i.i.d. Student t interval
+    assert 0.88 <= covered_boot / n_rep <= 0.99
+    assert covered_iid / n_rep < 0.4
+
+
+def test_bootstrap_of_independent_states_matches_student_t() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal(400)
+    lo, hi = M.bootstrap_mean_ci(x)  # every state its own group
+    half = M.ci95_halfwidth(x.std(ddof=1), x.size)
+    assert (hi - lo) / 2 == pytest.approx(half, rel=0.1)
+    assert (lo + hi) / 2 == pytest.approx(x.mean(), abs=0.1 * half)
+    # seeded: the same interval twice; curves (S, T) give one interval per column
+    assert M.bootstrap_mean_ci(x) == M.bootstrap_mean_ci(x)
+    lo2, hi2 = M.bootstrap_mean_ci(np.stack([x, 2 * x], axis=1))
+    np.testing.assert_allclose(lo2, [lo, 2 * lo]) and np.testing.assert_allclose(hi2, [hi, 2 * hi])
+    assert np.isnan(M.bootstrap_mean_ci(x, np.zeros(400))[0])  # one group: no interval
+
+
+def test_paired_ratio_interval() -> None:
+    rng = np.random.default_rng(2)
+    values, groups = _correlated_states(rng, between=1.0)
+    base = 10.0 + values  # two models on the same trajectories: one 1.2x the other, plus noise
+    other = 1.2 * base + 0.05 * rng.standard_normal(base.size)
+    lo, hi = M.bootstrap_ratio_ci(M.group_sums(other, groups), M.group_sums(base, groups))
+    assert lo < other.mean() / base.mean() < hi and hi - lo < 0.01  # pairing removes the levels
+    # unpaired, the trajectory levels would dominate: the two means' own intervals are wide
+    b_lo, b_hi = M.bootstrap_mean_ci(base, groups)
+    assert (b_hi - b_lo) / base.mean() > 10 * (hi - lo)
+    with pytest.raises(ValueError, match="same groups"):
+        M.bootstrap_ratio_ci((np.ones(3), np.ones(3)), (np.ones(2), np.ones(2)))
+
+
+def test_one_step_table_with_trajectories_uses_the_bootstrap() -> None:
+    rng = np.random.default_rng(3)
+    values, groups = _correlated_states(rng, n_traj=10, n_states=50)
+    mse = 1e-8 * (5.0 + values)
+    mats = np.zeros(mse.size, dtype=int)
+    t = M.one_step_mse_table(mse, mats, groups=groups)["water"]
+    lo, hi = M.bootstrap_mean_ci(mse, groups)
+    assert (t["ci_low"], t["ci_high"]) == (pytest.approx(lo), pytest.approx(hi))
+    assert t["ci95"] == pytest.approx((hi - lo) / 2)
+    assert t["n_trajectories"] == 10 and t["count"] == 500
+    assert t["trajectories"]["id"] == list(range(10)) and sum(t["trajectories"]["count"]) == 500
+    assert np.sum(t["trajectories"]["sum"]) == pytest.approx(mse.sum())
+    iid = M.one_step_mse_table(mse, mats)["water"]
+    assert t["ci95"] > 3 * iid["ci95"] and t["std"] == iid["std"]
+    # the comparison: a paired interval of the ratio, in the Markdown too
+    b = M.one_step_mse_table(mse / 1.5, mats, groups=groups)
+    c = M.compare_tables(t and {"water": t}, b)["water"]
+    assert c["ratio"] == pytest.approx(1.5)
+    assert c["ratio_ci_low"] == pytest.approx(1.5) and c["ratio_ci_high"] == pytest.approx(1.5)
+    md = M.comparison_to_markdown({"water": c})
+    assert "1.5 [1.5, 1.5]" in md and "bootstrap over the test trajectories" in md
+    assert f"[{lo / 1e-8:.3g}, {hi / 1e-8:.3g}]" in md
 
 
 # --------------------------------------------------------------------------- Table 1
@@ -144,7 +235,7 @@ def test_compare_tables_ratio_and_markdown() -> None:
     md = M.comparison_to_markdown(c)
     assert "VDGNS" in md and "Baseline" in md
     row = next(line for line in md.splitlines() if line.startswith("| water"))
-    assert "| 6 ±" in row and "| 4 ±" in row and "1.5" in row
+    assert "| 6 [6, 6] |" in row and "| 4 [4, 4] |" in row and "1.5" in row  # Student t: 0 wide
 
 
 # --------------------------------------------------------------------------- noise
@@ -222,6 +313,34 @@ def test_linearity_r2_linear_and_nonlinear() -> None:
     assert M.linearity_r2(lambda e: (A @ e)[None, :] + b, E, endpoints=False).shape == (4, 4)
 
 
+def test_centred_linearity_fails_on_a_response_with_no_linear_part() -> None:
+    """base + 0.2 h sin(pi a): the paper's pooled R^2 stays ~0.98, the centred one fails."""
+    rng = np.random.default_rng(0)
+    n = 200
+    base, h = rng.standard_normal((n, 2)), rng.standard_normal((n, 2))
+    E = np.eye(4)  # one-hot material means: along the path i -> j, e_i = 1 - a and e_j = a
+
+    def sine(e: np.ndarray) -> np.ndarray:  # sin(pi (1 - a)) + sin(pi a) = 2 sin(pi a)
+        return base + 0.1 * h * np.sin(np.pi * e).sum()
+
+    s = M.linearity_scores(sine, E, n_interp=10, endpoints=False)
+    off = ~np.eye(4, dtype=bool)
+    # the 10 interior points of the paper: pooled R^2 measured 0.979 on every pair
+    assert s["pooled"][off].min() > 0.97
+    np.testing.assert_allclose(s["pooled"], M.linearity_r2(sine, E, 10, endpoints=False))
+    # centred: 1 - mean(sin^2) / var(sin) over the path, measured -7.2: worse than no model
+    assert s["centred"][off].max() < 0.0
+    np.testing.assert_allclose(np.diag(s["centred"]), 1.0)
+    # a response linear in P passes both, however large the particle differences
+    A = rng.standard_normal((2, 4))
+    lin = M.linearity_scores(lambda e: 10 * base + 0.01 * (A @ e)[None, :], E, 10, False)
+    np.testing.assert_allclose(lin["pooled"], 1.0, atol=1e-9)
+    np.testing.assert_allclose(lin["centred"], 1.0, atol=1e-6)
+    # a response that ignores P: nothing to explain along the path
+    flat = M.linearity_scores(lambda e: base, E, 10, False)
+    assert np.isnan(flat["centred"][off]).all() and np.allclose(flat["pooled"], 1.0)
+
+
 def test_linearity_r2_nan_for_diverged_predictions() -> None:
     E = np.eye(2)
     r2 = M.linearity_r2(lambda e: np.full((3, 2), np.nan) if e[0] == 0.5 else np.ones((3, 2)), E, 3)
@@ -238,3 +357,113 @@ def test_friction_sweep_mse() -> None:
     np.testing.assert_allclose(a, [0.0, 22.5, 45.0])
     np.testing.assert_allclose(mean, [2.0, 5.0, 15.0])
     np.testing.assert_allclose(std, [np.sqrt(2), 1.0, np.sqrt(50)])
+
+
+# --------------------------------------------------------------------------- encoding probe
+
+
+def _videos(rng, per_material: int, spread: float, dim: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Encodings of ``per_material`` videos per material around one centre each (separation 6)."""
+    labels = np.repeat(np.arange(4), per_material)
+    centres = 6.0 * np.eye(4, dim)
+    return centres[labels] + spread * rng.standard_normal((len(labels), dim)), labels
+
+
+def test_encoding_probe_separable_encodings_are_read() -> None:
+    rng = np.random.default_rng(0)
+    train, y_train = _videos(rng, 30, 1.0)
+    test, y_test = _videos(rng, 30, 1.0)
+    p = M.encoding_probe(train, y_train, test, y_test, k=5)
+    assert p["materials"] == list(M.MATERIALS) and p["n_train"] == p["n_test"] == 120
+    assert p["linear_acc_test"] > 0.95 and p["knn_acc_test"] > 0.95
+    assert p["linear_acc_train"] > 0.95 and p["silhouette_test"] > 0.3
+    assert p["chance"] == 0.25
+    conf = np.asarray(p["confusion"])
+    assert conf.sum() == 120 and (conf.sum(1) == 30).all()  # row: the 30 videos of a material
+    assert np.trace(conf) / 120 == pytest.approx(p["linear_acc_test"])
+    assert np.trace(np.asarray(p["knn_confusion"])) / 120 == pytest.approx(p["knn_acc_test"])
+    assert p["predicted"][:3] == ["water"] * 3 and p["predicted"][-1] == "elastic"
+
+
+def test_encoding_probe_inseparable_encodings_give_chance() -> None:
+    rng = np.random.default_rng(1)
+    y = np.repeat(np.arange(4), 200)
+    train, test = rng.standard_normal((800, 8)), rng.standard_normal((800, 8))
+    p = M.encoding_probe(train, y, test, y, k=5)
+    # 800 test videos: the accuracy of a chance-level classifier has std 0.015 around 0.25
+    assert abs(p["linear_acc_test"] - 0.25) < 0.06 and abs(p["knn_acc_test"] - 0.25) < 0.06
+    assert abs(p["silhouette_test"]) < 0.05
+    # a collapsed encoder (one P for every video) reads nothing, and says so without failing
+    one = np.ones((120, 8))
+    y = np.repeat(np.arange(4), 30)
+    p = M.encoding_probe(one, y, one, y)
+    assert p["linear_acc_test"] == p["knn_acc_test"] == p["chance"] == 0.25
+    assert p["silhouette_test"] == 0.0
+
+
+def test_encoding_probe_memorised_training_videos_show_the_gap() -> None:
+    """Training videos that are told apart by something the test videos lack: train >> test."""
+    rng = np.random.default_rng(2)
+    y = np.repeat(np.arange(4), 10)
+    train = rng.standard_normal((40, 60))  # 60 dimensions for 40 videos: linearly separable
+    test = rng.standard_normal((40, 60))
+    p = M.encoding_probe(train, y, test, y, k=1, C=1e4)
+    assert p["linear_acc_train"] == 1.0 and p["linear_acc_test"] < 0.5
+
+
+def test_encoding_probe_markdown_and_bad_input() -> None:
+    rng = np.random.default_rng(3)
+    train, y = _videos(rng, 5, 0.5)
+    p = M.encoding_probe(train, y, train[::5], y[::5], k=50)
+    assert p["k"] == 20  # clipped to the training videos
+    md = M.encoding_probe_to_markdown(p)
+    assert "| linear probe accuracy, test videos | 1 |" in md
+    assert "| water | 1 | 0 | 0 | 0 | 1 |" in md and "recall" in md
+    with pytest.raises(ValueError, match="same P"):
+        M.encoding_probe(train, y, train[:, :3], y)
+    with pytest.raises(ValueError, match="at least 2 materials"):
+        M.linear_probe(train[:5], y[:5])
+    with pytest.raises(ValueError, match="k must be >= 1"):
+        M.encoding_probe(train, y, train, y, k=0)
+
+
+def test_nearest_material() -> None:
+    rng = np.random.default_rng(4)
+    train, y = _videos(rng, 30, 1.0)
+    near = M.nearest_material(train, y, 6.0 * np.eye(4, 8)[2])  # the sand centre
+    assert near["nearest"] == near["probable"] == "sand" and near["n_train"] == 120
+    assert list(near["distance"])[0] == "sand" and set(near["distance"]) == set(M.MATERIALS)
+    assert sum(near["probability"].values()) == pytest.approx(1.0)
+    assert near["probability"]["sand"] > 0.9
+    assert list(near["probability"].values()) == sorted(near["probability"].values())[::-1]
+    half = M.nearest_material(train, y, 3.0 * (np.eye(4, 8)[0] + np.eye(4, 8)[3]))
+    assert set(list(half["probability"])[:2]) == {"water", "elastic"}  # between two materials
+    assert max(half["probability"].values()) < 0.9
+    with pytest.raises(ValueError, match="does not match"):
+        M.nearest_material(train, y, np.zeros(3))
+
+
+def test_friction_pc1_correlation() -> None:
+    rng = np.random.default_rng(5)
+    # the test videos' P: water and sand at the two ends of the widest axis, snow and elastic
+    # on a narrower one (so PC 1 is the water - sand axis)
+    y = np.repeat(np.arange(4), 30)
+    centres = np.zeros((4, 8))
+    centres[0, 0], centres[2, 0], centres[1, 1], centres[3, 1] = -6.0, 6.0, 2.0, -2.0
+    ref = centres[y] + 0.5 * rng.standard_normal((120, 8))
+    water, sand = centres[0], centres[2]
+    angles = np.repeat(np.linspace(0.0, 45.0, 15), 4)
+    along = water + (sand - water) * (angles[:, None] / 45.0) + 0.2 * rng.standard_normal((60, 8))
+    c = M.friction_pc1_correlation(along, angles, ref, y)
+    assert c["rho"] > 0.9 and c["p"] < 1e-10 and c["rho_own"] > 0.9  # water -> sand: positive
+    assert c["reference_pc1"]["sand"] > c["reference_pc1"]["water"]
+    assert c["pc1"].shape == (60,) and 0 < c["explained_variance"] <= 1
+    # the same sweep backwards (sand-like at 0 deg) is negative whatever sign the PCA took
+    back = M.friction_pc1_correlation(along[::-1], angles, ref, y)
+    assert back["rho"] == pytest.approx(-c["rho"]) and back["rho_own"] == pytest.approx(
+        c["rho_own"]
+    )
+    noise = M.friction_pc1_correlation(rng.standard_normal((60, 8)), angles, ref, y)
+    assert abs(noise["rho"]) < 0.4 and noise["p"] > 1e-3
+    flat = M.friction_pc1_correlation(np.ones((60, 8)), angles, ref, y)
+    assert np.isnan(flat["rho"]) and np.isnan(flat["rho_own"])  # P constant: no ordering

@@ -198,3 +198,48 @@ def test_command_line_errors(runs, tmp_path, capsys, monkeypatch):
         assert e.value.code == 2, argv
         assert err.startswith("error: ") and err.count("\n") == 1, err
         assert re.search(message, err), (message, err)
+
+
+def test_prints_the_material_the_video_is_nearest_to(runs, tmp_path, capsys):
+    """P of the video against the P of the run's training videos: nearest mean, probabilities."""
+    from vdgns import metrics
+
+    sim = simulate.main(
+        sim_args(runs, "vdgns", "--test-video", "5", "--disc", "0.5", "0.5", "0.15",
+                 "--out", str(tmp_path / "near.h5"))
+    )  # fmt: skip
+    text = capsys.readouterr().out
+    model = mlflow.pytorch.load_model(f"runs:/{runs['vdgns']}/model")
+    with h5py.File(runs["data"] / "train.h5", "r") as f:
+        names = sorted(f)
+        videos = np.stack([f[n]["video"][()] for n in names])
+        materials = [f[n].attrs["material"] for n in names]
+    with torch.no_grad():
+        train = model.encode_video(torch.from_numpy(videos)).double().numpy()
+    expect = metrics.nearest_material(train, materials, sim.encoding)
+    assert sim.nearest["nearest"] == expect["nearest"] and sim.nearest["n_train"] == 12
+    for m, p in expect["probability"].items():
+        assert sim.nearest["probability"][m] == pytest.approx(p, abs=1e-4)
+    line = re.search(r"material: P is nearest to (\w+) \(.* 12 training videos.*: (.*)\)", text)
+    assert line and line.group(1) == expect["nearest"]
+    shown = dict(kv.split() for kv in line.group(2).split(", "))
+    assert list(shown) == list(expect["distance"])  # nearest first, every material
+    probs = re.search(r"linear probe on those videos' P: (.*?);", text).group(1)
+    assert sum(float(kv.split()[1]) for kv in probs.split(", ")) == pytest.approx(1, abs=0.01)
+    # this tiny run was not evaluated with EncodingProbe: the print says how to measure it
+    assert "how often it is right is not measured" in text
+    with h5py.File(tmp_path / "near.h5", "r") as f:
+        assert f.attrs["nearest_material"] == expect["nearest"]
+        assert f.attrs["probability"] == pytest.approx(max(expect["probability"].values()), 1e-4)
+
+    # without the training videos it says why, and still simulates
+    grey = np.zeros((8, 64, 64, 3), dtype=np.uint8)
+    np.save(tmp_path / "clip.npy", grey)
+    sim = simulate.main(
+        sim_args(runs, "vdgns", "--video", str(tmp_path / "clip.npy"), "--disc", "0.5", "0.5",
+                 "0.15", "--data-root", str(tmp_path), "--out", str(tmp_path / "b.npz"))
+    )  # fmt: skip
+    assert sim.nearest is None and sim.positions.shape[0] == STEPS
+    assert (
+        f"material: not read from P ({tmp_path}/train.h5 does not exist" in capsys.readouterr().out
+    )

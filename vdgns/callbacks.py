@@ -21,12 +21,23 @@ Metrics (``step`` is the trainer's global step unless said otherwise):
   with step = index of the noise level (see ``noise.json`` for the levels);
 * LatentSpace (VDGNS): ``eval/latent_explained_variance/pc1``, ``.../pc2``;
 * Silhouette (VDGNS): ``eval/silhouette`` with step = video length in frames;
+* EncodingProbe (VDGNS): ``eval/encoding/linear_acc_test`` (logistic regression on the
+  training videos' standardised P, scored on the test videos), ``.../linear_acc_train``,
+  ``.../knn_acc_test`` (k-NN, k = 5), ``.../silhouette_test``, ``.../silhouette_train``,
+  ``.../chance`` (share of the most common test material) and
+  ``eval/encoding/confusion/<true>/<predicted>`` (share of the true material's test videos the
+  linear probe calls ``predicted``; the diagonal is the recall);
 * Linearity (VDGNS): ``eval/linearity_r2_min``, ``eval/linearity_r2_mean`` (off-diagonal);
-* FrictionSweep: ``eval/friction_mse`` and ``eval/friction_mse_std`` with step = angle index.
+* FrictionSweep: ``eval/friction_mse`` and ``eval/friction_mse_std`` with step = angle index;
+  VDGNS also ``eval/friction_pc1_spearman`` (Spearman rho of the angle with the sweep videos'
+  projection on the test videos' first principal component, oriented water -> sand),
+  ``eval/friction_pc1_spearman_p`` and ``eval/friction_pc1_spearman_own`` (|rho| on the sweep's
+  own first component).
 
 Artifacts, all under ``evaluation/``: ``table1.md``, ``table1.csv``, one ``<key>.png`` figure
 per result (``noise``, ``rollout``, ``latent``, ``silhouette``, ``linearity``, ``friction``,
-``friction_latent``), ``figure1.png`` (the six panels, by :class:`Figure1`),
+``friction_latent``, ``friction_pc1``), ``encoding.md`` (the probe and its confusion),
+``figure1.png`` (the six panels, by :class:`Figure1`),
 ``rollouts/<i>_<material>_<trajectory>.gif`` (true | predicted) and ``.png`` (frames), and one
 JSON per result, ``<key>.json``. Repeated evaluations (``every_n_epochs``) overwrite them.
 
@@ -36,30 +47,52 @@ paper order, only those present; MSE in raw units, box units per frame^2, not x 
 * ``one_step.json`` - :func:`vdgns.metrics.one_step_mse_table` plus the model name::
 
     {"model": "vdgns" | "baseline",
-     "<material>": {"mean": float, "std": float, "ci95": float, "count": int,
+     "<material>": {"mean": float, "std": float, "ci_low": float, "ci_high": float,
+                    "ci95": float, "count": int, "n_trajectories": int,
+                    "trajectories": {"id": [K], "sum": [K], "count": [K]},
                     "encoding_variance": float  (VDGNS only)}, ...}
 
-  ``std``: sample std of the per-state MSE; ``ci95``: 95 % CI half-width of the mean.
+  ``std``: sample std of the per-state MSE; ``ci_low`` .. ``ci_high``: the 95 % interval of
+  the mean from a bootstrap over the test trajectories (``ci95``: its half-width);
+  ``trajectories``: per-trajectory MSE sums and state counts (a paired bootstrap of the
+  VDGNS / baseline ratio in :mod:`vdgns.compare`).
 * ``rollout.json``::
 
-    {"model": str, "time": [s, ...] (T), "start": frame, "steps": int,
-     "materials": {"<material>": {"mean": [T], "std": [T], "ci95": [T],
-                                  "count": int (rollouts averaged), "n_diverged": int}}}
+    {"model": str, "time": [s, ...] (T), "start": frame, "steps": int, "walls": bool,
+     "materials": {"<material>": {"mean": [T], "std": [T], "ci_low": [T], "ci_high": [T],
+                                  "ci95": [T], "count": int (rollouts averaged),
+                                  "n_diverged": int}},
+     "diagnostics": {"outside": {"<material>": {same keys}},
+                     "height_error": {"<material>": {same keys}}}}
 
-  W1 (box units) per time; diverged rollouts are counted, never averaged.
+  W1 (box units) per time; diverged rollouts are counted, never averaged; ``ci_low`` ..
+  ``ci_high``: 95 % interval of the mean from a bootstrap over the rollouts (trajectories).
+  ``walls``: the integrator's walls (:func:`vdgns.rollout.wall_boundary`); ``outside``: the
+  fraction of particles outside the box, ``height_error``: mean predicted minus mean true
+  height (box units), per time (non-finite rollouts left out).
 * ``noise.json``: ``{"model", "levels": [L], "mse": {m: [L]}, "increase": {m: [L] (%)},
-  "count": {m: int}}``.
+  "increase_ci": {m: [[low, high] x L] (%)}, "count": {m: int}}``; ``increase_ci``: 95 %
+  interval of the increase, a paired bootstrap over the trajectories.
 * ``latent.json`` (VDGNS): ``{"model", "trajectories": [K], "materials": [K],
   "encodings": [[P] x K], "points_2d": [[2] x K], "explained_variance": [2],
   "quantile": 0.85, "kde_level": {m: float}, "encoding_variance": {m: float}}``.
 * ``silhouette.json`` (VDGNS): ``{"model", "fps", "frames": [..], "seconds": [..],
   "silhouette": [..]}``.
 * ``linearity.json`` (VDGNS): ``{"model", "materials": [K], "r2": [[K] x K], "r2_min",
-  "r2_mean", "n_interp", "endpoints", "n_states", "mean_encodings": [[P] x K]}``.
-* ``friction.json``: ``{"model", "angles": [A] (deg), "mean": [A], "std": [A], "ci95": [A],
-  "count": [A]}`` plus, VDGNS, ``"video_angles": [K]``, ``"encodings": [[P] x K]``,
-  ``"points_2d": [[2] x K]`` (in the test videos' PCA plane). The baseline is fed the sand
-  one-hot at every angle.
+  "r2_mean", "r2_centred": [[K] x K], "r2_centred_min", "r2_centred_mean", "n_interp",
+  "endpoints", "n_states", "mean_encodings": [[P] x K]}``; ``r2``: the paper's pooled R^2,
+  ``r2_centred``: the R^2 of the P-dependent part (:func:`vdgns.metrics.linearity_scores`).
+* ``friction.json``: ``{"model", "angles": [A] (deg), "mean": [A], "std": [A], "ci_low": [A],
+  "ci_high": [A], "ci95": [A], "count": [A]}`` (the interval: a bootstrap over each angle's
+  trajectories) plus, VDGNS, ``"video_angles": [K]``, ``"encodings": [[P] x K]``,
+  ``"points_2d": [[2] x K]`` (in the test videos' PCA plane) and ``"pc1"``:
+  :func:`vdgns.metrics.friction_pc1_correlation` (``pc1 [K]``, ``rho``, ``p``, ``rho_own``,
+  ``p_own``, ``reference_pc1 {m: float}``, ``reference_pc1_std``, ``explained_variance``).
+  The baseline is fed the sand one-hot at every angle.
+* ``encoding.json`` (VDGNS): ``{"model", "fit_split": "train", "eval_split": "test",
+  "materials": [K], "linear_acc_test", "linear_acc_train", "knn_acc_test", "k",
+  "silhouette_test", "silhouette_train", "chance", "confusion": [[K] x K] (counts, row: true),
+  "knn_confusion", "n_train", "n_test", "trajectories": [S'], "true": [S'], "predicted": [S']}``.
 """
 
 from __future__ import annotations
@@ -80,11 +113,23 @@ from lightning.pytorch.utilities import rank_zero_warn
 
 from vdgns import evaluation, metrics, plots
 from vdgns.evaluation import MAX_NODES, NOISE_LEVELS, VIDEO_LENGTHS
+from vdgns.rollout import WALLS
 
 #: Splits whose videos the latent-space callbacks can encode (the sweep holds one material).
 VIDEO_SPLITS = ("test", "train")
+#: The :func:`vdgns.metrics.encoding_probe` numbers :class:`EncodingProbe` logs as
+#: ``eval/encoding/<name>`` (and ``vdgns.compare`` shows).
+ENCODING_METRICS = (
+    "linear_acc_test",
+    "linear_acc_train",
+    "knn_acc_test",
+    "silhouette_test",
+    "silhouette_train",
+    "chance",
+)
 
 __all__ = [
+    "EncodingProbe",
     "EvaluationCallback",
     "Figure1",
     "FrictionSweep",
@@ -320,6 +365,8 @@ class OneStepMSE(_StateSampled):
             values[f"eval/one_step_mse/{m}"] = row["mean"]
             values[f"eval/one_step_mse_std/{m}"] = row["std"]
             values[f"eval/one_step_mse_ci95/{m}"] = row["ci95"]
+            values[f"eval/one_step_mse_ci_low/{m}"] = row["ci_low"]
+            values[f"eval/one_step_mse_ci_high/{m}"] = row["ci_high"]
             if "encoding_variance" in row:
                 values[f"eval/encoding_variance/{m}"] = row["encoding_variance"]
         sink.metrics(values)
@@ -328,7 +375,9 @@ class OneStepMSE(_StateSampled):
             f"{len(result.mse)} states (every {self.state_stride}-th), each with a "
             f"class-matched video of another trajectory. MSE of the raw accelerations (box "
             f"units / frame^2), the plain mean over particles and dimensions; Std: sample "
-            f"standard deviation over states; 95% CI: half-width of the mean (Student t).\n\n"
+            f"standard deviation over states; 95% CI of the mean: percentile bootstrap over the "
+            f"trajectories ({metrics.BOOTSTRAP_RESAMPLES} resamples; the states of a trajectory "
+            f"are consecutive frames, not independent).\n\n"
         )
         sink.text(head + metrics.table_to_markdown(table), "table1.md")
         sink.text(metrics.table_to_csv(table), "table1.csv")
@@ -345,12 +394,21 @@ class Rollout(EvaluationCallback):
         frame_stride: W1 every n-th frame (and the last one).
         n_animations: trajectories (one per material first) animated as GIFs.
         gif_stride: every n-th frame in the GIF (5: real time at 20 fps).
-        band: band of the figure, "std" or "ci95".
+        band: band of the figure, "ci95" (the 95 % interval of the mean, a bootstrap over the
+            trajectories) or "std" (+- the sample std across rollouts).
         max_error: a rollout with W1 above this also counts as diverged (None: no limit).
         escape: a rollout whose particles leave the box by more than this (box units) counts as
             diverged and stops (None: as the paper, every rollout is averaged however far it
             drifts; non-finite or collapsed ones always stop).
+        walls: the MPM solver's walls in the integrator: a particle that a predicted step puts
+            beyond a wall goes back on it, its velocity into the wall removed
+            (:func:`vdgns.rollout.wall_boundary`); ``false``: the bare integrator.
         seed: seed of the video choice.
+
+    Logs beside W1, per material: the fraction of particles outside the box and the mean
+    height error over time (``rollout.json`` ``diagnostics``, ``rollout_diagnostics.png``,
+    ``rollout_table.md``, metrics ``eval/rollout_outside_{final,max}/<material>`` and
+    ``eval/rollout_height_error_{final,mean}/<material>``).
     """
 
     key = "rollout"
@@ -363,13 +421,15 @@ class Rollout(EvaluationCallback):
         frame_stride: int = 1,
         n_animations: int = 4,
         gif_stride: int = 5,
-        band: str = "std",
+        band: str = "ci95",
         max_error: float | None = None,
         escape: float | None = None,
+        walls: bool = WALLS,
         seed: int = 0,
         every_n_epochs: int | None = None,
     ) -> None:
         super().__init__(every_n_epochs)
+        self.walls = bool(walls)
         if band not in ("std", "ci95"):
             raise ValueError(f"band={band!r}: choose 'std' or 'ci95'")
         self.start, self.steps, self.max_trajectories = start, steps, max_trajectories
@@ -392,6 +452,7 @@ class Rollout(EvaluationCallback):
             keep=self.n_animations,
             max_error=self.max_error,
             escape=self.escape,
+            walls=self.walls,
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:
@@ -401,9 +462,29 @@ class Rollout(EvaluationCallback):
             values[f"eval/rollout_w1_mean/{m}"] = float(np.mean(s["mean"]))
             values[f"eval/rollout_diverged/{m}"] = s["n_diverged"]
             values["eval/rollout_diverged"] += s["n_diverged"]
+        diagnostics = result.diagnostics or {}
+        for m, s in diagnostics.get("outside", {}).items():
+            values[f"eval/rollout_outside_final/{m}"] = s["mean"][-1]
+            values[f"eval/rollout_outside_max/{m}"] = float(np.max(s["mean"]))
+        for m, s in diagnostics.get("height_error", {}).items():
+            values[f"eval/rollout_height_error_final/{m}"] = s["mean"][-1]
+            values[f"eval/rollout_height_error_mean/{m}"] = float(np.mean(s["mean"]))
         sink.metrics(values)
         sink.figure(
             plots.plot_rollout_error(result.summary, result.time, band=self.band), "rollout"
+        )
+        walls = "with walls" if result.walls else "without walls"
+        sink.figure(
+            plots.plot_rollout_diagnostics(
+                result.summary, diagnostics, result.time, band=self.band,
+                title=f"{result.model} rollouts, {walls}",
+            ),
+            "rollout_diagnostics",
+        )  # fmt: skip
+        sink.text(
+            f"Rollouts of {result.model} ({walls}), means over the rollouts\n\n"
+            + metrics.rollout_table_markdown(result.time, result.summary, diagnostics),
+            "rollout_table.md",
         )
         sink.json(
             {
@@ -411,7 +492,9 @@ class Rollout(EvaluationCallback):
                 "time": result.time,
                 "start": result.start,
                 "steps": result.steps,
+                "walls": result.walls,
                 "materials": result.summary,
+                "diagnostics": diagnostics,
             },
             self.key,
         )
@@ -487,6 +570,7 @@ class NoiseRobustness(EvaluationCallback):
                 "levels": result.levels,
                 "mse": result.mse,
                 "increase": result.increase,
+                "increase_ci": result.increase_ci,
                 "count": result.count,
             },
             self.key,
@@ -611,8 +695,67 @@ class Silhouette(EvaluationCallback):
         return {"by_length": result.scores, "fps": result.fps}
 
 
+class EncodingProbe(EvaluationCallback):
+    """Does P tell the material of videos the model never saw? (VDGNS)
+
+    Encodes the training and the test videos, fits a linear probe (logistic regression on
+    standardised P) and a k-NN vote on the training videos' P and scores both on the test
+    videos' (:func:`vdgns.evaluation.encoding_probe`); also the silhouettes of both sets.
+
+    Args:
+        k: neighbours of the k-NN vote.
+        C: inverse L2 strength of the logistic regression.
+    """
+
+    key = "encoding"
+    video_only = True
+
+    def __init__(self, k: int = 5, C: float = 1.0, every_n_epochs: int | None = None) -> None:
+        super().__init__(every_n_epochs)
+        if k < 1 or not C > 0:
+            raise ValueError(f"EncodingProbe: k={k} must be >= 1 and C={C} positive")
+        self.k, self.C = int(k), float(C)
+
+    def compute(self, trainer, pl_module) -> evaluation.EncodingProbeResult:
+        return evaluation.encoding_probe(pl_module, trainer.datamodule, k=self.k, C=self.C)
+
+    def write(self, sink, result, trainer, pl_module) -> None:
+        p = result.probe
+        values = {f"eval/encoding/{name}": p[name] for name in ENCODING_METRICS}
+        counts = np.asarray(p["confusion"], dtype=float)
+        for i, true in enumerate(p["materials"]):
+            n = counts[i].sum()
+            for j, pred in enumerate(p["materials"]):
+                values[f"eval/encoding/confusion/{true}/{pred}"] = counts[i, j] / n if n else None
+        sink.metrics(values)
+        head = (
+            f"# P of unseen videos: {result.model}\n\n"
+            f"A logistic regression on standardised P and a {p['k']}-NN vote, fitted on the "
+            f"{p['n_train']} {result.fit_split} videos' P, scored on the {p['n_test']} "
+            f"{result.eval_split} videos' P (never seen in training).\n\n"
+        )
+        sink.text(head + metrics.encoding_probe_to_markdown(p), "encoding.md")
+        sink.json(
+            {
+                "model": result.model,
+                "fit_split": result.fit_split,
+                "eval_split": result.eval_split,
+                **{k: v for k, v in p.items() if k != "predicted"},
+                "trajectories": result.names,
+                "true": [metrics.material_name(int(i)) for i in result.material],
+                "predicted": p["predicted"],
+            },
+            self.key,
+        )
+
+
 class Linearity(EvaluationCallback):
     """R^2 between predictions at interpolated encodings and interpolated predictions (VDGNS).
+
+    Logs the paper's pooled R^2 (``eval/linearity_r2_min|mean``) and the R^2 of the part of the
+    predictions that moves with P (``eval/linearity_r2_centred_min|mean``), which can fail
+    where the pooled one cannot; the heat map shows the first above the diagonal, the second
+    below it.
 
     Args:
         n_interp: encodings per pair of material means (10).
@@ -651,20 +794,22 @@ class Linearity(EvaluationCallback):
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:
-        off = result.off_diagonal()
-        sink.metrics(
-            {"eval/linearity_r2_min": np.nanmin(off), "eval/linearity_r2_mean": np.nanmean(off)}
-            if np.isfinite(off).any()
-            else {}
-        )
-        sink.figure(plots.plot_linearity(result.r2, labels=result.materials), "linearity")
+        out: dict[str, Any] = {"model": result.model, "materials": result.materials}
+        values = {}
+        for suffix, centred in (("", False), ("_centred", True)):
+            off = result.off_diagonal(centred)
+            finite = np.isfinite(off).any()
+            out[f"r2{suffix}"] = result.r2_centred if centred else result.r2
+            out[f"r2{suffix}_min"] = float(np.nanmin(off)) if finite else float("nan")
+            out[f"r2{suffix}_mean"] = float(np.nanmean(off)) if finite else float("nan")
+            if finite:
+                values[f"eval/linearity_r2{suffix}_min"] = out[f"r2{suffix}_min"]
+                values[f"eval/linearity_r2{suffix}_mean"] = out[f"r2{suffix}_mean"]
+        sink.metrics(values)
+        sink.figure(plots.plot_linearity(**self.panel(result, trainer)), "linearity")
         sink.json(
             {
-                "model": result.model,
-                "materials": result.materials,
-                "r2": result.r2,
-                "r2_min": float(np.nanmin(off)) if off.size else float("nan"),
-                "r2_mean": float(np.nanmean(off)) if off.size else float("nan"),
+                **out,
                 "n_interp": result.n_interp,
                 "endpoints": result.endpoints,
                 "n_states": result.n_states,
@@ -674,7 +819,7 @@ class Linearity(EvaluationCallback):
         )
 
     def panel(self, result, trainer) -> dict:
-        return {"r2": result.r2, "labels": result.materials}
+        return {"r2": result.r2, "labels": result.materials, "r2_centred": result.r2_centred}
 
 
 class FrictionSweep(_StateSampled):
@@ -704,6 +849,8 @@ class FrictionSweep(_StateSampled):
             "angles": result.angles,
             "mean": result.mean,
             "std": result.std,
+            "ci_low": result.ci_low,
+            "ci_high": result.ci_high,
             "ci95": result.ci95,
             "count": result.count,
         }
@@ -720,6 +867,20 @@ class FrictionSweep(_StateSampled):
                 extra_labels=result.video_angle,
             )
             sink.figure(fig, "friction_latent")
+        if result.pc1 is not None:
+            c = result.pc1
+            sink.metrics(
+                {
+                    "eval/friction_pc1_spearman": c["rho"],
+                    "eval/friction_pc1_spearman_p": c["p"],
+                    "eval/friction_pc1_spearman_own": c["rho_own"],
+                }
+            )
+            fig = plots.plot_friction_pc1(
+                result.video_angle, c["pc1"], c["rho"], c["reference_pc1"], c["reference_pc1_std"]
+            )
+            sink.figure(fig, "friction_pc1")
+            out["pc1"] = c
         sink.json(out, self.key)
 
     def panel(self, result, trainer) -> dict:

@@ -8,7 +8,10 @@ of Figure 1, from the evaluation each run logged (``evaluation/one_step.json`` a
 The comparison is logged as a new MLflow run of the same experiment (tag ``kind=comparison``):
 ``comparison/table1.md``, ``comparison/table1.csv``, ``comparison/comparison.json``,
 ``comparison/rollout_error.png`` and the metrics ``compare/ratio/<material>`` (VDGNS / baseline
-one-step MSE). Examples::
+one-step MSE) with ``compare/ratio_ci_low|high/<material>``, its 95 % interval from a paired
+bootstrap over the test trajectories (when both runs were evaluated on the same ones); with the VDGNS run's ``eval/encoding/*`` and ``eval/friction_pc1_spearman`` (how
+well P tells the material of unseen videos) also ``comparison/encoding.md`` and
+``compare/encoding_<name>``, ``compare/friction_pc1_spearman`` (n/a for the baseline). Examples::
 
     python -m vdgns.compare
     python -m vdgns.compare --vdgns 1f2e... --baseline 9c8b... --tracking-uri sqlite:///mlflow.db
@@ -25,7 +28,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +43,17 @@ ROLLOUT = "evaluation/rollout.json"
 SCALE = 1e-8
 #: The two sides of a comparison: model tag -> label on tables and figures.
 LABELS = {"vdgns": "VDGNS", "baseline": "Baseline"}
+#: How well P tells the material of unseen videos (``vdgns.callbacks.EncodingProbe``,
+#: ``FrictionSweep``): row label -> the run metric. The baseline has no P: n/a.
+ENCODING_ROWS = {
+    "linear probe accuracy, test videos": "eval/encoding/linear_acc_test",
+    "linear probe accuracy, training videos": "eval/encoding/linear_acc_train",
+    "k-NN accuracy, test videos": "eval/encoding/knn_acc_test",
+    "silhouette, test videos": "eval/encoding/silhouette_test",
+    "silhouette, training videos": "eval/encoding/silhouette_train",
+    "chance (most common test material)": "eval/encoding/chance",
+    "friction sweep: Spearman rho, PC 1 vs angle": "eval/friction_pc1_spearman",
+}
 
 
 class MissingEvaluation(TrackingError):
@@ -55,6 +69,7 @@ class Evaluation:
     one_step: dict[str, dict[str, float]]  # {material: {"mean", "std", "ci95", "count"[, ...]}}
     time: np.ndarray | None  # (T,) seconds of the rollout frames, None without a rollout
     rollout: dict[str, dict[str, Any]]  # {material: {"mean", "std", "ci95": (T,), "count", ...}}
+    metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
 
 
 @dataclass
@@ -67,6 +82,8 @@ class Comparison:
     markdown: str
     dataset_hashes: tuple[str, str]
     run_id: str | None = None
+    #: :data:`ENCODING_ROWS` metric -> {"vdgns": value, "baseline": value}, None where absent
+    encoding: dict[str, dict[str, float | None]] = field(default_factory=dict)
 
     @property
     def same_dataset(self) -> bool:
@@ -156,11 +173,15 @@ def load_evaluation(uri: str, run) -> Evaluation:
     rollout = {
         m: {
             **s,
-            **{k: np.asarray(s[k], dtype=float) for k in ("mean", "std", "ci95") if k in s},
+            **{
+                k: np.asarray(s[k], dtype=float)
+                for k in ("mean", "std", "ci95", "ci_low", "ci_high")
+                if k in s
+            },
         }
         for m, s in materials.items()
     }
-    return Evaluation(run_id, model, one_step, time, rollout)
+    return Evaluation(run_id, model, one_step, time, rollout, dict(run.data.metrics))
 
 
 # --------------------------------------------------------------------------- the comparison
@@ -177,6 +198,12 @@ def table_to_csv(table: dict[str, dict[str, float]]) -> str:
         "baseline_ci95",
         "ratio",
         "encoding_variance",
+        "vdgns_ci_low",
+        "vdgns_ci_high",
+        "baseline_ci_low",
+        "baseline_ci_high",
+        "ratio_ci_low",
+        "ratio_ci_high",
     ]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -222,7 +249,7 @@ def rollout_panel(evaluations: Sequence[Evaluation]) -> dict[str, Any] | None:
     return {"summaries": summaries, "time": time}
 
 
-def rollout_figure(a: Evaluation, b: Evaluation, band: str = "std"):
+def rollout_figure(a: Evaluation, b: Evaluation, band: str = "ci95"):
     """Both models' rollout error curves on one figure (paper Figure 1, top middle), or None."""
     from vdgns.plots import plot_rollout_error
 
@@ -239,7 +266,36 @@ def build_comparison(a: Evaluation, b: Evaluation, hashes: tuple[str, str]) -> C
             f"runs {a.run_id} and {b.run_id} share no material in {ONE_STEP} "
             f"({sorted(a.one_step)} vs {sorted(b.one_step)})"
         )
-    return Comparison(a, b, table, comparison_to_markdown(table, scale=SCALE), hashes)
+    encoding = {
+        key: {e.model: e.metrics.get(key) for e in (a, b)} for key in ENCODING_ROWS.values()
+    }
+    markdown = comparison_to_markdown(table, scale=SCALE)
+    return Comparison(a, b, table, markdown, hashes, encoding=encoding)
+
+
+def encoding_markdown(cmp: Comparison) -> str | None:
+    """The :data:`ENCODING_ROWS` of both runs as Markdown (n/a where a run has no value);
+    None when the VDGNS run logged none of them (evaluated before they existed)."""
+    if all(v.get("vdgns") is None for v in cmp.encoding.values()):
+        return None
+
+    def cell(x: float | None) -> str:
+        return "n/a" if x is None or not math.isfinite(x) else f"{x:.3g}"
+
+    lines = [
+        "| P of unseen videos | VDGNS | Baseline |",
+        "|---|---|---|",
+        *(
+            f"| {label} | {cell(cmp.encoding[key].get('vdgns'))} | "
+            f"{cell(cmp.encoding[key].get('baseline'))} |"
+            for label, key in ENCODING_ROWS.items()
+        ),
+    ]
+    note = (
+        "\nClassifiers fitted on the training videos' P, scored on the test videos' (never "
+        "seen in training); the baseline is fed the one-hot class, it has no P to read.\n"
+    )
+    return "\n".join(lines) + "\n" + note
 
 
 def _finite(x: float) -> bool:
@@ -277,8 +333,12 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
             "baseline_run": cmp.baseline.run_id,
             "dataset_hashes": list(cmp.dataset_hashes),
             "table": cmp.table,
+            "encoding": cmp.encoding,
         }
         client.log_text(run_id, json.dumps(payload, indent=2), "comparison/comparison.json")
+        enc_md = encoding_markdown(cmp)
+        if enc_md is not None:
+            client.log_text(run_id, enc_md, "comparison/encoding.md")
         fig = rollout_figure(cmp.vdgns, cmp.baseline)
         if fig is not None:
             client.log_figure(run_id, fig, "comparison/rollout_error.png")
@@ -287,9 +347,17 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
         now = int(run.info.start_time)
         metrics = []
         for m, row in cmp.table.items():
-            for key, name in (("ratio", "ratio"), ("vdgns", "vdgns"), ("baseline", "baseline")):
+            for key, name in (
+                ("ratio", "ratio"), ("ratio_ci_low", "ratio_ci_low"),
+                ("ratio_ci_high", "ratio_ci_high"), ("vdgns", "vdgns"), ("baseline", "baseline"),
+            ):  # fmt: skip
                 if _finite(row[key]):
                     metrics.append(Metric(f"compare/{name}/{m}", float(row[key]), now, 0))
+        for key, values in cmp.encoding.items():
+            v = values.get("vdgns")
+            if _finite(v):
+                name = key.removeprefix("eval/").replace("/", "_")
+                metrics.append(Metric(f"compare/{name}", float(v), now, 0))
         client.log_batch(run_id, metrics=metrics)
     except BaseException:
         client.set_terminated(run_id, "FAILED")
@@ -366,6 +434,14 @@ def main(argv: list[str] | None = None) -> str | None:
         f"{cmp.baseline.run_id}\n"
     )
     print(cmp.markdown)
+    enc_md = encoding_markdown(cmp)
+    if enc_md is None:
+        print(
+            f"note: VDGNS run {cmp.vdgns.run_id} has no eval/encoding/* metrics (P of unseen "
+            f"videos): `python -m vdgns.evaluate --run-id {cmp.vdgns.run_id}` logs them\n"
+        )
+    else:
+        print(enc_md)
     if not cmp.same_dataset:
         print("WARNING: different data sets (dataset_hash): see above.\n")
     import mlflow

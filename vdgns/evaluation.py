@@ -11,6 +11,8 @@ reduced by :mod:`vdgns.metrics` (REFERENCE section 6):
 * :func:`noise_robustness` - one-step MSE under the training noise scaled by each level;
 * :func:`latent_space` - PCA + KDE of the test videos' encodings (VDGNS only);
 * :func:`silhouette_vs_length` - silhouette score of the encodings vs video length (VDGNS);
+* :func:`encoding_probe` - the material read from the test videos' P by classifiers fitted on
+  the training videos' P (VDGNS);
 * :func:`linearity` - R^2 of predictions along encoding interpolations (VDGNS);
 * :func:`friction_sweep` - one-step MSE per friction angle of the ``sweep`` split.
 
@@ -37,10 +39,10 @@ import torch
 from sklearn.decomposition import PCA
 from torch import Tensor
 
-from vdgns import metrics
+from vdgns import metrics, schema
 from vdgns.data import DataError, StateDataset, VideoStateDataModule, collate
 from vdgns.features import NoiseConfig
-from vdgns.rollout import rollout
+from vdgns.rollout import WALLS, rollout
 from vdgns.schema import MATERIALS
 
 #: Most particles in one graph (one forward pass); bounds the memory of the edge latents.
@@ -51,6 +53,7 @@ NOISE_LEVELS: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0)
 VIDEO_LENGTHS: tuple[int, ...] = (5, 10, 20, 40, 80)
 
 __all__ = [
+    "EncodingProbeResult",
     "FrictionResult",
     "LatentResult",
     "LinearityResult",
@@ -59,6 +62,7 @@ __all__ = [
     "RolloutResult",
     "SilhouetteResult",
     "encode_videos",
+    "encoding_probe",
     "friction_sweep",
     "latent_space",
     "linearity",
@@ -106,7 +110,8 @@ def read_videos(ds: StateDataset, trajectories: Sequence[int], frames: int | Non
     """(K, F, 64, 64, 3) uint8 videos; ``frames=None`` takes the data module's ``video_frames``."""
     if frames is None:
         return np.stack([ds.read_video(k) for k in trajectories])
-    return np.stack([ds.file[ds.names[k]]["video"][:frames] for k in trajectories])
+    videos = [schema.read(ds.file[ds.names[k]]["video"], np.s_[:frames]) for k in trajectories]
+    return np.stack(videos)
 
 
 def _encode(model, videos: np.ndarray) -> Tensor:
@@ -167,7 +172,7 @@ def _state_batches(
     for i, (s, v) in enumerate(zip(states, videos)):
         k, t = ds.state(int(s))
         if k != cached_k:
-            cached_k, positions = k, ds.file[ds.names[k]]["position"][()]
+            cached_k, positions = k, schema.read(ds.file[ds.names[k]]["position"])
         n = positions.shape[1]
         if samples and nodes + n > max_nodes:
             yield np.array(index), collate(samples)
@@ -208,7 +213,7 @@ def _state_mse(
         generator = torch.Generator(device=device).manual_seed(seed)
     out = np.empty(len(states))
     for index, raw in _state_batches(ds, states, videos, max_nodes):
-        batch = dm.make_batch(_to(raw, device), noise, generator)
+        batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
         encoding = (
             model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
         )
@@ -262,11 +267,12 @@ class OneStepResult:
     encoding_material: np.ndarray
 
     def table(self) -> dict[str, dict[str, float]]:
-        """:func:`vdgns.metrics.one_step_mse_table`: mean, std, ci95, count[, encoding_variance]."""
+        """:func:`vdgns.metrics.one_step_mse_table`: mean, std, the 95 % interval of the mean
+        from a bootstrap over the trajectories, count[, encoding_variance]."""
         if self.encodings is None:
-            return metrics.one_step_mse_table(self.mse, self.material)
+            return metrics.one_step_mse_table(self.mse, self.material, groups=self.trajectory)
         return metrics.one_step_mse_table(
-            self.mse, self.material, self.encodings, self.encoding_material
+            self.mse, self.material, self.encodings, self.encoding_material, self.trajectory
         )
 
 
@@ -329,6 +335,9 @@ class NoiseResult:
         levels: ``(L,)`` noise levels, ascending, 0 included.
         mse: ``{material: [mean MSE at each level]}``.
         increase: ``{material: [% increase over level 0 at each level]}``.
+        increase_ci: ``{material: [[low, high] % at each level]}``, the 95 % interval of the
+            increase from a paired bootstrap over the trajectories (the same resampled
+            trajectories at the level and at 0).
     """
 
     model: str
@@ -336,6 +345,7 @@ class NoiseResult:
     mse: dict[str, list[float]]
     increase: dict[str, list[float]]
     count: dict[str, int]
+    increase_ci: dict[str, list[list[float]]] | None = None
 
     def increase_by_level(self) -> dict[str, dict[float, float]]:
         """``{material: {level: %}}``, the layout of :func:`vdgns.plots.plot_noise_robustness`."""
@@ -361,23 +371,38 @@ def noise_robustness(
         raise ValueError(f"noise levels must be >= 0, got {levels}")
     ds = dm.dataset(split, state_stride)
     by_level: dict[float, dict[str, float]] = {}
+    sums: dict[float, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     with evaluating(model):
         table = _video_table(model, ds)
         for level in levels:
             noise = dm.noise.scaled(level) if level > 0 else None
             states, _, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
-            material = ds.material_index[states // len(ds.frames)]
+            traj = states // len(ds.frames)
+            material = ds.material_index[traj]
             by_level[level] = {
                 m: row["mean"] for m, row in metrics.one_step_mse_table(mse, material).items()
             }
+            sums[level] = {
+                m: metrics.group_sums(mse[material == i], traj[material == i])
+                for i, m in enumerate(MATERIALS)
+                if (material == i).any()
+            }
     increase = metrics.noise_increase(by_level)
     counts = metrics.one_step_mse_table(mse, material)
+    ci = {
+        m: [
+            [100.0 * (r - 1.0) for r in metrics.bootstrap_ratio_ci(sums[lv][m], sums[0.0][m])]
+            for lv in levels
+        ]
+        for m in increase
+    }
     return NoiseResult(
         model=model.model_name,
         levels=levels,
         mse={m: [by_level[lv][m] for lv in levels] for m in by_level[0.0]},
         increase={m: [inc[lv] for lv in levels] for m, inc in increase.items()},
         count={m: int(row["count"]) for m, row in counts.items()},
+        increase_ci=ci,
     )
 
 
@@ -397,6 +422,11 @@ class RolloutResult:
         summary: :func:`vdgns.metrics.summarise_rollouts` per material.
         animations: ``[{"name", "material", "true", "pred"}]`` with ``(steps, N, 2)`` positions of
             the first few trajectories (one per material first), for GIFs.
+        walls: whether the integrator applied the walls (:func:`vdgns.rollout.wall_boundary`).
+        outside: ``(R, T)`` fraction of each rollout's particles outside the box, per frame.
+        height_error: ``(R, T)`` mean predicted minus mean true height (box units), per frame.
+        diagnostics: ``{"outside": ..., "height_error": ...}``, each summarised per material
+            like ``summary`` (:func:`vdgns.metrics.summarise_rollouts`).
     """
 
     model: str
@@ -411,6 +441,10 @@ class RolloutResult:
     diverged: np.ndarray
     summary: dict[str, dict]
     animations: list[dict]
+    walls: bool = WALLS
+    outside: np.ndarray | None = None
+    height_error: np.ndarray | None = None
+    diagnostics: dict[str, dict[str, dict]] | None = None
 
 
 def _balanced(material_index: np.ndarray, n: int | None) -> np.ndarray:
@@ -435,6 +469,7 @@ def rollouts(
     keep: int = 4,
     max_error: float | None = None,
     escape: float | None = None,
+    walls: bool = WALLS,
 ) -> RolloutResult:
     """Roll every test trajectory out from frame ``start`` (1 s) for ``steps`` frames (to 4 s).
 
@@ -447,9 +482,13 @@ def rollouts(
     paper, which averages every rollout however far it drifts) is counted in ``n_diverged``, not
     averaged.
 
+    Beside W1, per frame: the fraction of particles outside the box and the mean height error
+    (predicted minus true mean y), summarised per material in ``diagnostics``.
+
     Args:
         max_trajectories: at most this many trajectories, balanced over materials (None: all).
         keep: predicted positions of this many trajectories are kept for animations.
+        walls: the MPM solver's walls in the integrator (:func:`vdgns.rollout.rollout`).
     """
     ds = dm.dataset(split)
     c = ds.history
@@ -462,7 +501,10 @@ def rollouts(
     trajs = _balanced(ds.material_index, max_trajectories)
     rng = np.random.default_rng(seed)
     videos = np.array([rng.choice(_others_of_class(ds.material_index, k)) for k in trajs])
-    positions = [ds.file[ds.names[k]]["position"][start - c : start + steps + 1] for k in trajs]
+    positions = [
+        schema.read(ds.file[ds.names[k]]["position"], np.s_[start - c : start + steps + 1])
+        for k in trajs
+    ]
     sizes = [p.shape[1] for p in positions]
     window = torch.from_numpy(np.concatenate([p[: c + 1] for p in positions], axis=1))
     window = window.transpose(0, 1).contiguous()  # (N, C + 1, 2)
@@ -475,7 +517,7 @@ def rollouts(
         else:
             encoding = model.one_hot(material.to(device))
         pred, diverged = rollout(
-            model, window.to(device), batch.to(device), encoding, steps, escape=escape
+            model, window.to(device), batch.to(device), encoding, steps, escape=escape, walls=walls
         )
     pred = pred.cpu().numpy()
     frames = np.unique(np.r_[np.arange(0, steps, max(1, int(frame_stride))), steps - 1])
@@ -483,6 +525,19 @@ def rollouts(
     curves = np.stack(
         [
             metrics.wasserstein_curve(p[c + 1 :][frames], pred[frames, bounds[r] : bounds[r + 1]])
+            for r, p in enumerate(positions)
+        ]
+    )
+    box = model.stats.bounds.cpu().numpy()
+    outside = np.stack(
+        [
+            metrics.outside_fraction_curve(pred[frames, bounds[r] : bounds[r + 1]], box)
+            for r in range(len(positions))
+        ]
+    )
+    height = np.stack(
+        [
+            metrics.height_error_curve(p[c + 1 :][frames], pred[frames, bounds[r] : bounds[r + 1]])
             for r, p in enumerate(positions)
         ]
     )
@@ -510,6 +565,13 @@ def rollouts(
         diverged=diverged.cpu().numpy(),
         summary=metrics.summarise_rollouts(curves, material.numpy(), max_error),
         animations=animations,
+        walls=bool(walls),
+        outside=outside,
+        height_error=height,
+        diagnostics={
+            "outside": metrics.summarise_rollouts(outside, material.numpy()),
+            "height_error": metrics.summarise_rollouts(height, material.numpy()),
+        },
     )
 
 
@@ -609,6 +671,58 @@ def silhouette_vs_length(
     return SilhouetteResult(model=model.model_name, fps=fps, scores=scores)
 
 
+# --------------------------------------------------------------------------- encoding probe
+
+
+@dataclass
+class EncodingProbeResult:
+    """The material read from P of videos the classifiers never saw (VDGNS).
+
+    Attributes:
+        probe: :func:`vdgns.metrics.encoding_probe` of the ``fit_split`` videos' P (the
+            classifiers are fitted on it) and the ``eval_split`` videos' (scored on it).
+        names: trajectory names of the ``eval_split`` videos (the order of ``probe["predicted"]``).
+        material: ``(S',)`` their class indices.
+    """
+
+    model: str
+    fit_split: str
+    eval_split: str
+    probe: dict
+    names: list[str]
+    material: np.ndarray
+
+
+def encoding_probe(
+    model,
+    dm: VideoStateDataModule,
+    k: int = 5,
+    C: float = 1.0,
+    fit_split: str = "train",
+    eval_split: str = "test",
+) -> EncodingProbeResult:
+    """Encode the ``fit_split`` and ``eval_split`` videos, fit a linear probe and a k-NN on the
+    first and score both on the second (:func:`vdgns.metrics.encoding_probe`; VDGNS only)."""
+    _require_video(model, "the encoding probe")
+    fit_ds, eval_ds = dm.dataset(fit_split), dm.dataset(eval_split)
+    probe = metrics.encoding_probe(
+        encode_videos(model, fit_ds),
+        fit_ds.material_index,
+        encode_videos(model, eval_ds),
+        eval_ds.material_index,
+        k=k,
+        C=C,
+    )
+    return EncodingProbeResult(
+        model=model.model_name,
+        fit_split=fit_split,
+        eval_split=eval_split,
+        probe=probe,
+        names=list(eval_ds.names),
+        material=eval_ds.material_index.copy(),
+    )
+
+
 # --------------------------------------------------------------------------- linearity
 
 
@@ -618,7 +732,9 @@ class LinearityResult:
 
     Attributes:
         materials: the K materials (rows and columns of ``r2``).
-        r2: ``(K, K)`` symmetric, ones on the diagonal.
+        r2: ``(K, K)`` the paper's pooled R^2, symmetric, ones on the diagonal.
+        r2_centred: ``(K, K)`` the R^2 of the P-dependent part (each particle's predictions
+            centred over the interpolation path, :func:`vdgns.metrics.linearity_scores`).
         mean_encodings: ``(K, P)``.
     """
 
@@ -629,9 +745,11 @@ class LinearityResult:
     n_interp: int
     endpoints: bool
     n_states: int
+    r2_centred: np.ndarray | None = None
 
-    def off_diagonal(self) -> np.ndarray:
-        return self.r2[~np.eye(len(self.r2), dtype=bool)]
+    def off_diagonal(self, centred: bool = False) -> np.ndarray:
+        r2 = self.r2_centred if centred else self.r2
+        return r2[~np.eye(len(r2), dtype=bool)]
 
 
 def linearity(
@@ -659,18 +777,19 @@ def linearity(
     videos = np.zeros(len(states), dtype=int)  # unused: P is set by hand
     _, raw = next(_state_batches(ds, states, videos, max_nodes=np.iinfo(np.int64).max))
     device = _device(model)
-    batch = dm.make_batch(_to(raw, device))
+    batch = dm.make_batch(_to(raw, device), stats=model.stats)
 
     def predict(e: np.ndarray) -> np.ndarray:
         p = torch.as_tensor(e, dtype=torch.float32, device=device).expand(batch.num_states, -1)
         return model.predict_acceleration(batch.graph, p).double().cpu().numpy()
 
     with evaluating(model):
-        r2 = metrics.linearity_r2(predict, means, n_interp=n_interp, endpoints=endpoints)
+        r2 = metrics.linearity_scores(predict, means, n_interp=n_interp, endpoints=endpoints)
     return LinearityResult(
         model=model.model_name,
         materials=materials,
-        r2=r2,
+        r2=r2["pooled"],
+        r2_centred=r2["centred"],
         mean_encodings=means,
         n_interp=int(n_interp),
         endpoints=bool(endpoints),
@@ -686,11 +805,15 @@ class FrictionResult:
     """One-step MSE per friction angle of the sweep split (and, VDGNS, the sweep encodings).
 
     Attributes:
-        angles: ``(A,)`` friction angles in degrees; mean, std, ci95, count: ``(A,)`` per angle.
+        angles: ``(A,)`` friction angles in degrees; mean, std, ci95, count: ``(A,)`` per angle;
+            ci_low, ci_high: ``(A,)`` the 95 % interval of the mean from a bootstrap over the
+            angle's trajectories (``ci95``: its half-width).
         mse, sample_angle: ``(S,)`` per state.
         encodings: ``(K, P)`` sweep video encodings, video_angle ``(K,)``, points_2d ``(K, 2)``
             projected into the PCA plane of the test videos (reference_points ``(K_t, 2)``,
-            reference_material ``(K_t,)``); all None for the baseline.
+            reference_material ``(K_t,)``); pc1: the rank correlation of the angle with the
+            sweep videos' first principal component of P (:func:`vdgns.metrics.
+            friction_pc1_correlation`, PC1 of the reference videos); all None for the baseline.
     """
 
     model: str
@@ -706,6 +829,9 @@ class FrictionResult:
     points_2d: np.ndarray | None = None
     reference_points: np.ndarray | None = None
     reference_material: np.ndarray | None = None
+    pc1: dict | None = None  # :func:`vdgns.metrics.friction_pc1_correlation` (VDGNS)
+    ci_low: np.ndarray | None = None
+    ci_high: np.ndarray | None = None
 
 
 def friction_sweep(
@@ -736,7 +862,11 @@ def friction_sweep(
         mse = _state_mse(model, dm, ds, states, videos, table, None, seed, max_nodes)
     angles, mean, std = metrics.friction_sweep_mse(mse, angle[traj])
     count = np.array([(angle[traj] == a).sum() for a in angles])
-    ci95 = np.array([metrics.ci95_halfwidth(s, n) for s, n in zip(std, count)], dtype=float)
+    ends = np.array(
+        [metrics.bootstrap_mean_ci(mse[angle[traj] == a], traj[angle[traj] == a]) for a in angles],
+        dtype=float,
+    ).reshape(len(angles), 2)
+    ci95 = (ends[:, 1] - ends[:, 0]) / 2.0
     result = FrictionResult(
         model=model.model_name,
         angles=angles,
@@ -746,6 +876,8 @@ def friction_sweep(
         count=count,
         mse=mse,
         sample_angle=angle[traj],
+        ci_low=ends[:, 0],
+        ci_high=ends[:, 1],
     )
     if table is not None:
         ref = dm.dataset(reference_split)
@@ -755,4 +887,7 @@ def friction_sweep(
         result.reference_points, pca = metrics.pca_2d(ref_enc)
         result.points_2d = pca.transform(result.encodings)
         result.reference_material = ref.material_index.copy()
+        result.pc1 = metrics.friction_pc1_correlation(
+            result.encodings, angle, ref_enc, ref.material_index
+        )
     return result

@@ -7,11 +7,18 @@ One function per quantity of the paper's Table 1 and Figure 1 (see ``docs`` / RE
 * :func:`noise_increase` - noise robustness;
 * :func:`pca_2d`, :func:`kde_levels` - latent-space density;
 * :func:`silhouette`, :func:`silhouette_by_length` - encoding quality vs video length;
-* :func:`linearity_r2` - linearity between encodings and predicted accelerations;
-* :func:`friction_sweep_mse` - one-step MSE per friction angle.
+* :func:`encoding_probe`, :func:`nearest_material` - the material read from P by classifiers
+  fitted on the training videos' P (accuracy on unseen videos, confusion);
+* :func:`linearity_r2`, :func:`linearity_scores` - linearity between encodings and predicted
+  accelerations (the paper's pooled R^2, and the R^2 of the P-dependent part);
+* :func:`friction_sweep_mse` - one-step MSE per friction angle; :func:`friction_pc1_correlation`
+  - rank correlation of the angle with the sweep videos' first principal component of P.
 
-Conventions: spreads are sample standard deviations (``ddof=1``) and 95 % confidence intervals
-of the mean (Student t, half-width), never the variance (the authors' "+-" was a variance).
+Conventions: spreads are sample standard deviations (``ddof=1``) and 95 % intervals of the mean,
+never the variance (the authors' "+-" was a variance). States of one trajectory are consecutive
+frames, strongly correlated, so the intervals come from a bootstrap over trajectories
+(:func:`bootstrap_mean_ci`, :func:`bootstrap_ratio_ci`); the Student t interval
+(:func:`ci95_halfwidth`) only where samples are independent.
 A diverged rollout (NaN/inf positions) never raises: its Wasserstein distance is ``inf`` and the
 aggregators leave it out and count it. Only numpy, scipy, scikit-learn and POT are used; POT
 (which itself imports torch when installed) is imported only when an exact EMD is needed.
@@ -29,25 +36,44 @@ from scipy import stats
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 from sklearn.decomposition import PCA
+from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import r2_score, silhouette_score
+from sklearn.neighbors import KNeighborsClassifier
+from sklearn.pipeline import Pipeline, make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from vdgns.schema import MATERIALS
 
 __all__ = [
     "MATERIALS",
+    "BOOTSTRAP_RESAMPLES",
+    "bootstrap_mean_ci",
+    "bootstrap_ratio_ci",
+    "bootstrap_weights",
     "ci95_halfwidth",
     "compare_tables",
     "comparison_to_markdown",
+    "confusion",
+    "encoding_probe",
+    "encoding_probe_to_markdown",
     "encoding_variance",
+    "friction_pc1_correlation",
     "friction_sweep_mse",
+    "group_sums",
+    "height_error_curve",
     "kde_grid",
     "kde_levels",
+    "linear_probe",
     "linearity_r2",
+    "linearity_scores",
     "material_name",
+    "nearest_material",
     "noise_increase",
     "one_step_mse",
     "one_step_mse_table",
+    "outside_fraction_curve",
     "pca_2d",
+    "rollout_table_markdown",
     "silhouette",
     "silhouette_by_length",
     "summarise_rollouts",
@@ -96,6 +122,95 @@ def ci95_halfwidth(std: np.ndarray | float, n: int) -> np.ndarray | float:
     return stats.t.ppf(0.975, n - 1) * np.asarray(std, dtype=float) / np.sqrt(n)
 
 
+#: Resamples of :func:`bootstrap_mean_ci` (percentile interval; 2000 gives its 2.5 % and 97.5 %
+#: quantiles to about +-2 % of the interval's width).
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def group_sums(values: np.ndarray, groups: np.ndarray | Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """Per-group sums ``(K, ...)`` and counts ``(K,)`` of ``values (S, ...)``, groups sorted."""
+    v = np.asarray(values, dtype=float)
+    _, inverse = np.unique(np.asarray(groups).ravel(), return_inverse=True)
+    if inverse.size != v.shape[0]:
+        raise ValueError(f"groups has {inverse.size} entries but values has {v.shape[0]} rows")
+    sums = np.zeros((inverse.max(initial=-1) + 1, *v.shape[1:]))
+    np.add.at(sums, inverse, v)
+    return sums, np.bincount(inverse, minlength=len(sums)).astype(float)
+
+
+def bootstrap_weights(
+    n_groups: int, n_resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> np.ndarray:
+    """``(n_resamples, n_groups)`` counts: how often each group is drawn in each resample.
+
+    A resample draws ``n_groups`` groups with replacement (a multinomial draw), seeded.
+    """
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(n_groups, np.full(n_groups, 1.0 / n_groups), size=n_resamples).astype(
+        float
+    )
+
+
+def _percentiles(draws: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+    q = 100.0 * np.array([(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    lo, hi = np.nanpercentile(draws, q, axis=0)
+    return lo[()], hi[()]
+
+
+def bootstrap_mean_ci(
+    values: np.ndarray,
+    groups: np.ndarray | Sequence | None = None,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[np.ndarray | float, np.ndarray | float]:
+    """Percentile bootstrap interval ``(low, high)`` of the mean of ``values`` over groups.
+
+    ``values (S,)`` or ``(S, T)`` (a curve per row); ``groups (S,)``: the trajectory of each row
+    (None: every row its own group). Each resample draws the groups with replacement and takes
+    the mean over all rows of the drawn groups (the estimator that is reported: the plain mean
+    over states). Rows of one trajectory are correlated (consecutive frames), so resampling
+    trajectories, not rows, gives an interval of the right width. NaN with fewer than 2 groups.
+    Vectorised: one ``(n_resamples, K)`` weight matrix.
+    """
+    v = np.asarray(values, dtype=float)
+    sums, counts = group_sums(v, np.arange(v.shape[0]) if groups is None else groups)
+    if len(counts) < 2:
+        nan = np.full(v.shape[1:], np.nan)[()]
+        return nan, nan
+    w = bootstrap_weights(len(counts), n_resamples, seed)
+    means = (w @ sums.reshape(len(counts), -1)) / (w @ counts)[:, None]
+    lo, hi = _percentiles(means.reshape(n_resamples, *v.shape[1:]), level)
+    return lo, hi
+
+
+def bootstrap_ratio_ci(
+    numerator: tuple[np.ndarray, np.ndarray],
+    denominator: tuple[np.ndarray, np.ndarray],
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    level: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Paired bootstrap interval of ``mean(numerator) / mean(denominator)`` over shared groups.
+
+    Each argument is ``(sums (K,), counts (K,))`` per group (:func:`group_sums`), the same K
+    groups in the same order (e.g. the test trajectories evaluated by two models, or at two
+    noise levels): one resample draws the same groups for both. NaN with fewer than 2 groups.
+    """
+    (sn, cn), (sd, cd) = (tuple(np.asarray(a, dtype=float) for a in x) for x in (numerator, denominator))
+    if not (sn.shape == cn.shape == sd.shape == cd.shape) or sn.ndim != 1:
+        raise ValueError(
+            f"numerator and denominator need (K,) sums and counts of the same groups, got "
+            f"{sn.shape}, {cn.shape}, {sd.shape}, {cd.shape}"
+        )
+    if len(sn) < 2:
+        return float("nan"), float("nan")
+    w = bootstrap_weights(len(sn), n_resamples, seed)
+    ratio = ((w @ sn) / (w @ cn)) / ((w @ sd) / (w @ cd))
+    lo, hi = _percentiles(ratio, level)
+    return float(lo), float(hi)
+
+
 def _std(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """Sample standard deviation (``ddof=1``) along ``axis``; NaN with fewer than 2 samples."""
     x = np.asarray(x, dtype=float)
@@ -138,6 +253,9 @@ def one_step_mse_table(
     materials: np.ndarray | Sequence,
     encodings: np.ndarray | None = None,
     encoding_materials: np.ndarray | Sequence | None = None,
+    groups: np.ndarray | Sequence | None = None,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = 0,
 ) -> dict[str, dict[str, float]]:
     """Table 1 numbers for one model: one-step MSE per material, and (VDGNS) encoding variance.
 
@@ -147,25 +265,45 @@ def one_step_mse_table(
         encodings: ``(S_v, P)`` physical encodings of the test videos (VDGNS only), or None.
         encoding_materials: ``(S_v,)`` material of each video; defaults to ``materials``
             (then ``S_v`` must equal ``S``).
+        groups: ``(S,)`` trajectory of each sample: the 95 % interval of the mean is then the
+            bootstrap over trajectories (:func:`bootstrap_mean_ci`, ``n_resamples``, ``seed``).
+            None: samples are independent (Student t interval).
 
     Returns:
-        ``{material: {"mean", "std", "ci95", "count"[, "encoding_variance"]}}`` in paper order:
-        mean of the per-sample MSE, its sample std across samples (``ddof=1``), the 95 % CI
-        half-width of the mean (Student t) and the number of samples; encoding variance as in
-        :func:`encoding_variance`. Values are unscaled (Table 1 prints them x 1e-8).
+        ``{material: {"mean", "std", "ci95", "ci_low", "ci_high", "count"[, "n_trajectories",
+        "trajectories", "encoding_variance"]}}`` in paper order: mean of the per-sample MSE, its
+        sample std across samples (``ddof=1``), the 95 % interval of the mean (``ci_low`` ..
+        ``ci_high``; ``ci95`` is its half-width, for a "+-") and the number of samples; with
+        ``groups`` also the number of trajectories and ``trajectories = {"id", "sum", "count"}``
+        (per-trajectory MSE sums and state counts, for a paired bootstrap of a ratio between two
+        models, :func:`bootstrap_ratio_ci`); encoding variance as in :func:`encoding_variance`.
+        Values are unscaled (Table 1 prints them x 1e-8).
     """
     mse = np.asarray(per_sample_mse, dtype=float).ravel()
     names = np.asarray(_material_names(materials, mse.size))
     table: dict[str, dict[str, float]] = {}
+    traj = None if groups is None else np.asarray(groups).ravel()
+    if traj is not None and traj.size != mse.size:
+        raise ValueError(f"groups has {traj.size} entries but there are {mse.size} samples")
     for m in _ordered(names.tolist()):
-        x = mse[names == m]
+        sel = names == m
+        x = mse[sel]
         std = float(_std(x))
-        table[m] = {
-            "mean": float(x.mean()),
-            "std": std,
-            "ci95": float(ci95_halfwidth(std, x.size)),
-            "count": int(x.size),
-        }
+        row: dict[str, Any] = {"mean": float(x.mean()), "std": std}
+        if traj is None:
+            half = float(ci95_halfwidth(std, x.size))
+            row.update(ci95=half, ci_low=row["mean"] - half, ci_high=row["mean"] + half)
+        else:
+            lo, hi = bootstrap_mean_ci(x, traj[sel], n_resamples, seed=seed)
+            ids = np.unique(traj[sel])
+            sums, counts = group_sums(x, traj[sel])
+            row.update(ci95=float(hi - lo) / 2.0, ci_low=float(lo), ci_high=float(hi))
+            row["n_trajectories"] = int(ids.size)
+            row["trajectories"] = {
+                "id": ids.tolist(), "sum": sums.tolist(), "count": counts.astype(int).tolist()
+            }  # fmt: skip
+        row["count"] = int(x.size)
+        table[m] = row
     if encodings is not None:
         enc = np.asarray(encodings, dtype=float)
         if enc.ndim != 2:
@@ -182,11 +320,19 @@ def _fmt(x: float, digits: int = 4) -> str:
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}g}"
 
 
+def _interval(row: Mapping[str, Any], scale: float, prefix: str = "") -> str:
+    """A row's 95 % interval as "[low, high]", or "+- half-width" for rows without its ends."""
+    lo, hi = row.get(prefix + "ci_low"), row.get(prefix + "ci_high")
+    if lo is None or hi is None:
+        return "± " + _fmt(row[prefix + "ci95"] / scale, 2)
+    return f"[{_fmt(lo / scale, 3)}, {_fmt(hi / scale, 3)}]"
+
+
 def table_to_markdown(table: Mapping[str, Mapping[str, float]], scale: float = 1e-8) -> str:
     """Markdown of a :func:`one_step_mse_table`; MSE columns divided by ``scale`` (x 1e-8)."""
     has_enc = any("encoding_variance" in row for row in table.values())
     unit = f"[x{scale:g}]"
-    head = ["Material", "n", f"One-step MSE {unit}", f"Std {unit}", f"95% CI half-width {unit}"]
+    head = ["Material", "n", f"One-step MSE {unit}", f"Std {unit}", f"95% CI of the mean {unit}"]
     if has_enc:
         head.append("Encoding variance")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -196,7 +342,7 @@ def table_to_markdown(table: Mapping[str, Mapping[str, float]], scale: float = 1
             str(int(row["count"])),
             _fmt(row["mean"] / scale),
             _fmt(row["std"] / scale),
-            _fmt(row["ci95"] / scale),
+            _interval(row, scale),
         ]
         if has_enc:
             cells.append(_fmt(row.get("encoding_variance", np.nan), 3))
@@ -208,13 +354,18 @@ def table_to_csv(table: Mapping[str, Mapping[str, float]]) -> str:
     """CSV of a :func:`one_step_mse_table`, unscaled values at full precision."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["material", "count", "mse_mean", "mse_std", "mse_ci95", "encoding_variance"])
+    w.writerow(
+        ["material", "count", "mse_mean", "mse_std", "mse_ci95", "encoding_variance",
+         "mse_ci_low", "mse_ci_high", "n_trajectories"]
+    )  # fmt: skip
     for m, row in table.items():
         enc = row.get("encoding_variance", np.nan)
         w.writerow(
             [m, int(row["count"])]
             + [repr(float(row[k])) for k in ("mean", "std", "ci95")]
             + [repr(float(enc))]
+            + [repr(float(row.get(k, np.nan))) for k in ("ci_low", "ci_high")]
+            + [row.get("n_trajectories", "")]
         )
     return buf.getvalue()
 
@@ -225,23 +376,32 @@ def compare_tables(
 ) -> dict[str, dict[str, float]]:
     """Table 1 side by side: per material (present in both) VDGNS and baseline MSE and their ratio.
 
-    Returns ``{material: {"vdgns", "vdgns_std", "vdgns_ci95", "baseline", "baseline_std",
-    "baseline_ci95", "ratio", "encoding_variance"}}`` with ``ratio = vdgns / baseline`` (mean
-    MSEs) and the VDGNS encoding variance (NaN when the VDGNS table has none).
+    Returns ``{material: {"vdgns", "vdgns_std", "vdgns_ci95", "vdgns_ci_low", "vdgns_ci_high",
+    "baseline", ... (the same for the baseline), "ratio", "ratio_ci_low", "ratio_ci_high",
+    "encoding_variance"}}`` with ``ratio = vdgns / baseline`` (mean MSEs), its 95 % interval
+    from a paired bootstrap over the test trajectories (:func:`bootstrap_ratio_ci`, when both
+    tables carry the per-trajectory sums of the same trajectories, else NaN) and the VDGNS
+    encoding variance (NaN when the VDGNS table has none).
     """
     out: dict[str, dict[str, float]] = {}
     for m in _ordered([k for k in vdgns_table if k in baseline_table]):
         v, b = vdgns_table[m], baseline_table[m]
-        out[m] = {
-            "vdgns": float(v["mean"]),
-            "vdgns_std": float(v["std"]),
-            "vdgns_ci95": float(v["ci95"]),
-            "baseline": float(b["mean"]),
-            "baseline_std": float(b["std"]),
-            "baseline_ci95": float(b["ci95"]),
-            "ratio": float(v["mean"] / b["mean"]) if b["mean"] != 0 else float("nan"),
-            "encoding_variance": float(v.get("encoding_variance", np.nan)),
-        }
+        row = {}
+        for name, t in (("vdgns", v), ("baseline", b)):
+            row[name] = float(t["mean"])
+            row[f"{name}_std"] = float(t["std"])
+            row[f"{name}_ci95"] = float(t["ci95"])
+            row[f"{name}_ci_low"] = float(t.get("ci_low", t["mean"] - t["ci95"]))
+            row[f"{name}_ci_high"] = float(t.get("ci_high", t["mean"] + t["ci95"]))
+        row["ratio"] = float(v["mean"] / b["mean"]) if b["mean"] != 0 else float("nan")
+        row["ratio_ci_low"] = row["ratio_ci_high"] = float("nan")
+        tv, tb = v.get("trajectories"), b.get("trajectories")
+        if tv and tb and list(tv["id"]) == list(tb["id"]):
+            row["ratio_ci_low"], row["ratio_ci_high"] = bootstrap_ratio_ci(
+                (tv["sum"], tv["count"]), (tb["sum"], tb["count"])
+            )
+        row["encoding_variance"] = float(v.get("encoding_variance", np.nan))
+        out[m] = row
     return out
 
 
@@ -251,7 +411,8 @@ def comparison_to_markdown(
     """Markdown in the layout of the paper's Table 1, from :func:`compare_tables`.
 
     Columns: System | One-step MSE [x scale] VDGNS | Baseline | Ratio | Encoding variance VDGNS;
-    "a +- b" is the mean +- the 95 % CI half-width of the mean (not the variance).
+    "a [lo, hi]" is the mean and its 95 % interval (bootstrap over the test trajectories; the
+    ratio's paired), "a +- b" the mean +- the interval half-width for tables without the ends.
     """
     unit = f"[x{scale:g}]"
     head = [
@@ -263,15 +424,21 @@ def comparison_to_markdown(
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, r in comparison.items():
+        ratio = _fmt(r["ratio"], 3)
+        if np.isfinite(r.get("ratio_ci_low", np.nan)):
+            ratio += f" [{_fmt(r['ratio_ci_low'], 3)}, {_fmt(r['ratio_ci_high'], 3)}]"
         cells = [
             m,
-            f"{_fmt(r['vdgns'] / scale)} ± {_fmt(r['vdgns_ci95'] / scale, 2)}",
-            f"{_fmt(r['baseline'] / scale)} ± {_fmt(r['baseline_ci95'] / scale, 2)}",
-            _fmt(r["ratio"], 3),
+            f"{_fmt(r['vdgns'] / scale)} {_interval(r, scale, 'vdgns_')}",
+            f"{_fmt(r['baseline'] / scale)} {_interval(r, scale, 'baseline_')}",
+            ratio,
             _fmt(r["encoding_variance"], 3),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    note = "\n± : 95% confidence interval half-width of the mean over test samples (Student t).\n"
+    note = (
+        "\n[lo, hi]: 95% interval of the mean, from a bootstrap over the test trajectories "
+        "(the ratio's: paired, the same trajectories for both models).\n"
+    )
     return "\n".join(lines) + "\n" + note
 
 
@@ -322,6 +489,27 @@ def wasserstein_curve(true: np.ndarray, pred: np.ndarray, method: str = "auto") 
     return np.array([wasserstein(t, p, method) for t, p in zip(true, pred)], dtype=float)
 
 
+def outside_fraction_curve(pred: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Per frame, the fraction of the particles of ``pred (T, N, 2)`` outside the box ``bounds``
+    ((2, 2): [[x_lo, x_hi], [y_lo, y_hi]]) -> ``(T,)``; NaN for frames with non-finite positions."""
+    pred, b = np.asarray(pred, dtype=float), np.asarray(bounds, dtype=float)
+    if pred.ndim != 3 or b.shape != (2, 2):
+        raise ValueError(f"pred must be (T, N, 2) and bounds (2, 2), got {pred.shape}, {b.shape}")
+    out = ((pred < b[:, 0]) | (pred > b[:, 1])).any(axis=2).mean(axis=1)
+    return np.where(np.isfinite(pred).all(axis=(1, 2)), out, np.nan)
+
+
+def height_error_curve(true: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Per frame, the mean height of ``pred (T, M, 2)`` minus that of ``true (T, N, 2)`` -> ``(T,)``
+    (box units; negative: the prediction sinks). NaN for frames with non-finite positions."""
+    true, pred = np.asarray(true, dtype=float), np.asarray(pred, dtype=float)
+    if true.ndim != 3 or pred.ndim != 3 or true.shape[0] != pred.shape[0]:
+        raise ValueError(
+            f"true and pred must be (T, N, D) with the same T, got {true.shape} and {pred.shape}"
+        )
+    return pred[:, :, 1].mean(axis=1) - true[:, :, 1].mean(axis=1)
+
+
 def summarise_rollouts(
     curves: np.ndarray, materials: np.ndarray | Sequence, max_error: float | None = None
 ) -> dict[str, dict[str, Any]]:
@@ -333,11 +521,12 @@ def summarise_rollouts(
         max_error: a rollout with any value above this also counts as diverged (None: no limit).
 
     Returns:
-        ``{material: {"mean", "std", "ci95": (T,) arrays, "count": rollouts kept,
-        "n_diverged": rollouts left out}}`` in paper order. A rollout is diverged when any of
-        its values is non-finite or above ``max_error``. ``std`` is the sample std across kept
-        rollouts (``ddof=1``), ``ci95`` the Student-t 95 % half-width of the mean; both NaN
-        with fewer than 2 kept rollouts, all three NaN with none.
+        ``{material: {"mean", "std", "ci_low", "ci_high", "ci95": (T,) arrays, "count":
+        rollouts kept, "n_diverged": rollouts left out}}`` in paper order. A rollout is diverged
+        when any of its values is non-finite or above ``max_error``. ``std`` is the sample std
+        across kept rollouts (``ddof=1``); ``ci_low`` .. ``ci_high`` the 95 % interval of the
+        mean from a bootstrap over the rollouts (one per trajectory, :func:`bootstrap_mean_ci`),
+        ``ci95`` its half-width; NaN with fewer than 2 kept rollouts, all NaN with none.
     """
     c = np.asarray(curves, dtype=float)
     if c.ndim != 2:
@@ -353,14 +542,48 @@ def summarise_rollouts(
         n = kept.shape[0]
         nan = np.full(c.shape[1], np.nan)
         std = _std(kept) if n >= 2 else nan
+        lo, hi = bootstrap_mean_ci(kept) if n >= 2 else (nan, nan)
         out[m] = {
             "mean": kept.mean(axis=0) if n else nan,
             "std": std,
-            "ci95": ci95_halfwidth(std, n) if n >= 2 else nan,
+            "ci_low": lo,
+            "ci_high": hi,
+            "ci95": (hi - lo) / 2.0,
             "count": int(n),
             "n_diverged": int((sel & ~ok).sum()),
         }
     return out
+
+
+def rollout_table_markdown(
+    time: np.ndarray,
+    summary: Mapping[str, Mapping[str, Any]],
+    diagnostics: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    at: Sequence[float] = (2.0, 3.0, 4.0),
+) -> str:
+    """Markdown table per material: W1, the fraction of particles outside the box and the mean
+    height error at the frames nearest the times ``at`` (seconds; those beyond the last frame
+    give the last one), means over the rollouts of :func:`summarise_rollouts` summaries."""
+    time = np.asarray(time, dtype=float)
+    cols = sorted({int(np.argmin(np.abs(time - t))) for t in at})
+    head = " | ".join(f"t = {time[i]:.2f} s" for i in cols)
+    lines = [
+        f"| material | quantity | {head} |",
+        "| --- | --- |" + " --- |" * len(cols),
+    ]
+    rows = (
+        ("W1 [box units]", summary),
+        ("outside the box [fraction]", diagnostics.get("outside", {})),
+        ("height error [box units]", diagnostics.get("height_error", {})),
+    )
+    for m in _ordered([material_name(k) for k in summary]):
+        for label, table in rows:
+            s = {material_name(k): v for k, v in table.items()}.get(m)
+            if s is None:
+                continue
+            mean = np.asarray(s["mean"], dtype=float)
+            lines.append(f"| {m} | {label} | " + " | ".join(_fmt(mean[i]) for i in cols) + " |")
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- noise robustness
@@ -498,6 +721,229 @@ def kde_levels(
     return density, level
 
 
+# --------------------------------------------------------------------------- encoding probe
+
+
+def linear_probe(encodings: np.ndarray, labels: np.ndarray | Sequence, C: float = 1.0) -> Pipeline:
+    """A linear classifier of the material from P: logistic regression on standardised P.
+
+    ``encodings (S, P)`` with material ``labels (S,)`` (names or class indices); the scaler is
+    fitted on these encodings too (a constant dimension is left unscaled). ``C``: inverse L2
+    strength of sklearn's :class:`~sklearn.linear_model.LogisticRegression` (lbfgs, multinomial).
+    The fitted pipeline's ``classes_`` are material names; ``predict_proba`` gives the
+    probability of each.
+    """
+    e = np.asarray(encodings, dtype=float)
+    if e.ndim != 2:
+        raise ValueError(f"encodings must have shape (S, P), got {e.shape}")
+    names = _material_names(labels, e.shape[0], "labels")
+    if len(set(names)) < 2:
+        raise ValueError(f"a classifier needs at least 2 materials, got {sorted(set(names))}")
+    model = make_pipeline(StandardScaler(), LogisticRegression(C=C, max_iter=5000))
+    return model.fit(e, names)
+
+
+def confusion(
+    true: np.ndarray | Sequence, predicted: np.ndarray | Sequence, materials: Sequence[str]
+) -> np.ndarray:
+    """``(K, K)`` counts: row = true material, column = predicted, in the order ``materials``."""
+    t = _material_names(true, len(true), "true")
+    p = _material_names(predicted, len(t), "predicted")
+    index = {m: i for i, m in enumerate(materials)}
+    out = np.zeros((len(materials), len(materials)), dtype=int)
+    for a, b in zip(t, p):
+        out[index[a], index[b]] += 1
+    return out
+
+
+def _silhouette_or_nan(encodings: np.ndarray, labels: Sequence) -> float:
+    try:
+        return silhouette(encodings, labels)
+    except ValueError:  # fewer than 2 materials, or as many as videos
+        return float("nan")
+
+
+def encoding_probe(
+    train_encodings: np.ndarray,
+    train_labels: np.ndarray | Sequence,
+    test_encodings: np.ndarray,
+    test_labels: np.ndarray | Sequence,
+    k: int = 5,
+    C: float = 1.0,
+) -> dict[str, Any]:
+    """How well P tells the material of videos the classifiers never saw.
+
+    Two classifiers are fitted on the training videos' P (``train_encodings (S, P)``,
+    ``train_labels (S,)``) and scored on the test videos' (``(S', P)``, ``(S',)``): the
+    :func:`linear_probe` and a k-nearest-neighbour vote (Euclidean, on P standardised with the
+    training scaler, ``k`` clipped to S). Silhouettes (:func:`silhouette`, raw P) of both sets.
+
+    Returns:
+        ``{"materials": [K] (rows/columns of the confusions, paper order), "linear_acc_test",
+        "linear_acc_train" (on the videos it was fitted on), "knn_acc_test", "k",
+        "silhouette_test", "silhouette_train", "chance" (share of the most common test
+        material: what a constant guess scores), "confusion" (K, K) counts of the linear probe
+        on the test videos (row: true, column: predicted), "knn_confusion" (K, K),
+        "predicted" [S'] the linear probe's material per test video, "n_train", "n_test"}``.
+        Silhouettes are NaN where undefined (one material, or one video per material).
+    """
+    tr, te = np.asarray(train_encodings, dtype=float), np.asarray(test_encodings, dtype=float)
+    if tr.ndim != 2 or te.ndim != 2 or tr.shape[1] != te.shape[1]:
+        raise ValueError(
+            f"train and test encodings must be (S, P) with the same P, got {tr.shape} and "
+            f"{te.shape}"
+        )
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    y_tr = _material_names(train_labels, tr.shape[0], "train_labels")
+    y_te = _material_names(test_labels, te.shape[0], "test_labels")
+    materials = _ordered(y_tr + y_te)
+    linear = linear_probe(tr, y_tr, C)
+    pred = linear.predict(te).tolist()
+    k = min(int(k), tr.shape[0])
+    scaler = linear[0]
+    knn = KNeighborsClassifier(n_neighbors=k).fit(scaler.transform(tr), y_tr)
+    knn_pred = knn.predict(scaler.transform(te)).tolist()
+    counts = np.array([y_te.count(m) for m in materials])
+    return {
+        "materials": materials,
+        "linear_acc_test": float(np.mean(np.array(pred) == np.array(y_te))),
+        "linear_acc_train": float(np.mean(linear.predict(tr) == np.array(y_tr))),
+        "knn_acc_test": float(np.mean(np.array(knn_pred) == np.array(y_te))),
+        "k": k,
+        "silhouette_test": _silhouette_or_nan(te, y_te),
+        "silhouette_train": _silhouette_or_nan(tr, y_tr),
+        "chance": float(counts.max() / counts.sum()),
+        "confusion": confusion(y_te, pred, materials),
+        "knn_confusion": confusion(y_te, knn_pred, materials),
+        "predicted": pred,
+        "n_train": int(tr.shape[0]),
+        "n_test": int(te.shape[0]),
+    }
+
+
+def encoding_probe_to_markdown(probe: Mapping[str, Any]) -> str:
+    """The numbers of :func:`encoding_probe` and its linear probe's confusion as Markdown."""
+    rows = [
+        ("linear probe accuracy, test videos", probe["linear_acc_test"]),
+        ("linear probe accuracy, training videos (fitted on)", probe["linear_acc_train"]),
+        (f"{probe['k']}-NN accuracy, test videos", probe["knn_acc_test"]),
+        ("silhouette, test videos", probe["silhouette_test"]),
+        ("silhouette, training videos", probe["silhouette_train"]),
+        ("chance (most common test material)", probe["chance"]),
+    ]
+    lines = ["| quantity | value |", "|---|---|"]
+    lines += [f"| {name} | {_fmt(v, 3)} |" for name, v in rows]
+    materials = list(probe["materials"])
+    lines += ["", "Linear probe on the test videos (row: true material, column: predicted):", ""]
+    lines += ["| true \\ predicted | " + " | ".join(materials) + " | recall |"]
+    lines += ["|" + "---|" * (len(materials) + 2)]
+    for m, row in zip(materials, np.asarray(probe["confusion"])):
+        recall = row[materials.index(m)] / row.sum() if row.sum() else float("nan")
+        lines.append(f"| {m} | " + " | ".join(str(int(c)) for c in row) + f" | {_fmt(recall, 3)} |")
+    return "\n".join(lines) + "\n"
+
+
+def nearest_material(
+    train_encodings: np.ndarray,
+    train_labels: np.ndarray | Sequence,
+    encoding: np.ndarray,
+    C: float = 1.0,
+) -> dict[str, Any]:
+    """Which material one encoding ``(P,)`` is nearest to, by the training videos' P.
+
+    Two readings, both on P standardised with the training videos' scaler: the Euclidean
+    distance to each material's mean training encoding, and the probability of each material
+    under the :func:`linear_probe` fitted on the training videos.
+
+    Returns:
+        ``{"nearest": material of the closest mean, "distance": {m: float} (ascending),
+        "probable": most probable material, "probability": {m: float} (descending),
+        "n_train": int}``.
+    """
+    tr = np.asarray(train_encodings, dtype=float)
+    e = np.asarray(encoding, dtype=float).reshape(1, -1)
+    if tr.ndim != 2 or e.shape[1] != tr.shape[1]:
+        raise ValueError(f"encoding of size {e.shape[1]} does not match training P {tr.shape}")
+    names = np.asarray(_material_names(train_labels, tr.shape[0], "train_labels"))
+    probe = linear_probe(tr, names, C)
+    scaler = probe[0]
+    z, ztr = scaler.transform(e)[0], scaler.transform(tr)
+    dist = {m: float(np.linalg.norm(z - ztr[names == m].mean(0))) for m in _ordered(names)}
+    prob = dict(zip(probe.classes_.tolist(), probe.predict_proba(e)[0].tolist()))
+    dist = dict(sorted(dist.items(), key=lambda kv: kv[1]))
+    prob = dict(sorted(prob.items(), key=lambda kv: -kv[1]))
+    return {
+        "nearest": next(iter(dist)),
+        "distance": dist,
+        "probable": next(iter(prob)),
+        "probability": prob,
+        "n_train": int(tr.shape[0]),
+    }
+
+
+def friction_pc1_correlation(
+    sweep_encodings: np.ndarray,
+    angles: np.ndarray | Sequence,
+    reference_encodings: np.ndarray,
+    reference_labels: np.ndarray | Sequence,
+) -> dict[str, Any]:
+    """Spearman rank correlation of the friction angle with the sweep videos' first PC of P.
+
+    The first principal component is that of ``reference_encodings (S, P)`` (the test videos
+    of the four materials, the plane the latent panels draw), oriented so that the mean of the
+    sand videos lies above that of the water videos (when both are present): a positive
+    ``rho`` says P moves from water towards sand as the friction grows, as the paper's sweep
+    (0 deg: water-like, 45 deg: sand) should. The sweep's own first PC (fitted on
+    ``sweep_encodings (K, P)`` alone) is also given, as ``rho_own`` = |rho| (its sign is
+    arbitrary): whether P orders the angles along any one direction at all.
+
+    Returns:
+        ``{"pc1": (K,) sweep projections on the reference PC1, "rho", "p" (two-sided),
+        "rho_own", "p_own", "reference_pc1": {material: mean projection of its reference
+        videos}, "reference_pc1_std": {material: sample std}, "explained_variance": float
+        (of PC1 in the reference)}``; rho NaN when the projections are constant.
+    """
+    sw = np.asarray(sweep_encodings, dtype=float)
+    ref = np.asarray(reference_encodings, dtype=float)
+    ang = np.asarray(angles, dtype=float).ravel()
+    if sw.ndim != 2 or ref.ndim != 2 or sw.shape[1] != ref.shape[1] or len(ang) != len(sw):
+        raise ValueError(
+            f"sweep encodings (K, P) with K angles and reference encodings (S, P) needed, got "
+            f"{sw.shape}, {ang.shape} angles and {ref.shape}"
+        )
+    names = np.asarray(_material_names(reference_labels, ref.shape[0], "reference_labels"))
+    with np.errstate(invalid="ignore", divide="ignore"):  # a collapsed P: no variance to explain
+        pca = PCA(n_components=1).fit(ref)
+    ref_pc1 = pca.transform(ref)[:, 0]
+    if {"water", "sand"} <= set(names.tolist()):
+        if ref_pc1[names == "sand"].mean() < ref_pc1[names == "water"].mean():
+            ref_pc1 = -ref_pc1
+            pca.components_ = -pca.components_
+    pc1 = pca.transform(sw)[:, 0]
+    varies = len(sw) >= 2 and bool(np.ptp(sw, axis=0).any())
+    own = PCA(n_components=1).fit_transform(sw)[:, 0] if varies else np.zeros(len(sw))
+
+    def spearman(x: np.ndarray) -> tuple[float, float]:
+        if len(x) < 3 or np.ptp(x) == 0 or np.ptp(ang) == 0:
+            return float("nan"), float("nan")
+        r = stats.spearmanr(x, ang)
+        return float(r.statistic), float(r.pvalue)
+
+    rho, p = spearman(pc1)
+    rho_own, p_own = spearman(own)
+    return {
+        "pc1": pc1,
+        "rho": rho,
+        "p": p,
+        "rho_own": abs(rho_own),
+        "p_own": p_own,
+        "reference_pc1": {m: float(ref_pc1[names == m].mean()) for m in _ordered(names)},
+        "reference_pc1_std": {m: float(_std(ref_pc1[names == m])) for m in _ordered(names)},
+        "explained_variance": float(pca.explained_variance_ratio_[0]),
+    }
+
+
 # --------------------------------------------------------------------------- linearity
 
 
@@ -522,6 +968,30 @@ def linearity_r2(
     the same encodings); it is computed for i < j and mirrored. The diagonal is 1 by definition
     (all e_a equal e_i: the prediction is trivially linear). A pair whose predictions are
     non-finite gets NaN.
+
+    This pooled R^2 divides by a variance made mostly of differences between particles, which
+    do not depend on P at all; :func:`linearity_scores` adds the R^2 of the P-dependent part.
+    """
+    return linearity_scores(predict, mean_encodings, n_interp, endpoints)["pooled"]
+
+
+def linearity_scores(
+    predict: Callable[[np.ndarray], np.ndarray],
+    mean_encodings: np.ndarray,
+    n_interp: int = 10,
+    endpoints: bool = True,
+) -> dict[str, np.ndarray]:
+    """The paper's pooled R^2 and the R^2 of the P-dependent part, ``(K, K)`` each.
+
+    ``"pooled"``: :func:`linearity_r2`. ``"centred"``: the same residuals, divided by the
+    variance of the predictions along the interpolation path only: each particle's (and
+    dimension's) prediction is centred on its mean over the ``a`` of the path before R^2, so the
+    differences between particles, which P does not change, no longer count. It is 1 when the
+    response to P is linear, 0 when the linear interpolation explains none of how the
+    prediction moves with P, negative when it is worse than that mean. A response with no
+    linear part (``base + 0.2 h sin(pi a)``) keeps a pooled R^2 near 0.98 and gets a centred
+    one far below 0. A pair whose predictions do not move with P (by less than 1e-10 of their
+    size) has a centred R^2 of NaN (nothing to explain). Same symmetry, diagonal (1) and NaN rules as :func:`linearity_r2`.
     """
     E = np.asarray(mean_encodings, dtype=float)
     if E.ndim != 2:
@@ -531,7 +1001,7 @@ def linearity_r2(
     alphas = np.linspace(0.0, 1.0, n_interp) if endpoints else np.linspace(0, 1, n_interp + 2)[1:-1]
     K = E.shape[0]
     ends = [np.asarray(predict(E[i]), dtype=float) for i in range(K)]
-    r2 = np.eye(K)
+    r2, centred = np.eye(K), np.eye(K)
     for i in range(K):
         for j in range(i + 1, K):
             model = np.stack([np.asarray(predict((1 - a) * E[i] + a * E[j])) for a in alphas])
@@ -542,9 +1012,15 @@ def linearity_r2(
                 )
             if np.isfinite(model).all() and np.isfinite(linear).all():
                 r2[i, j] = r2[j, i] = r2_score(model.ravel(), linear.ravel())
+                residual = np.sum((model - linear) ** 2)
+                path = np.sum((model - model.mean(axis=0, keepdims=True)) ** 2)
+                # a path along which the prediction moves by rounding errors only (< 1e-10 of
+                # its size) has nothing to explain
+                moves = path > 1e-20 * np.sum(model**2)
+                centred[i, j] = centred[j, i] = 1.0 - residual / path if moves else np.nan
             else:
-                r2[i, j] = r2[j, i] = np.nan
-    return r2
+                r2[i, j] = r2[j, i] = centred[i, j] = centred[j, i] = np.nan
+    return {"pooled": r2, "centred": centred}
 
 
 # --------------------------------------------------------------------------- friction sweep

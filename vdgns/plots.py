@@ -134,8 +134,8 @@ def plot_rollout_error(
         summaries: ``{model_name: summary}`` with summaries from
             :func:`vdgns.metrics.summarise_rollouts` (one summary alone is accepted too).
         time: ``(T,)`` time of each frame in seconds.
-        band: "std" (mean +- sample std across rollouts), "ci95" (mean +- 95 % CI half-width)
-            or "none".
+        band: "std" (mean +- sample std across rollouts), "ci95" (the 95 % interval of the
+            mean, ``ci_low`` .. ``ci_high`` of the summary, else mean +- ``ci95``) or "none".
     """
     if band not in ("std", "ci95", "none"):
         raise ValueError(f"band must be 'std', 'ci95' or 'none', got {band!r}")
@@ -155,7 +155,10 @@ def plot_rollout_error(
                 )
             c = material_colour(m)
             ax.plot(time, mean, ls=ls, color=c, lw=1.5)
-            if band != "none":
+            if band == "ci95" and "ci_low" in s and "ci_high" in s:
+                lo, hi = (np.asarray(s[k], dtype=float) for k in ("ci_low", "ci_high"))
+                ax.fill_between(time, lo, hi, color=c, alpha=0.15, lw=0)
+            elif band != "none":
                 w = np.asarray(s[band], dtype=float)
                 ax.fill_between(time, mean - w, mean + w, color=c, alpha=0.15, lw=0)
             if s.get("n_diverged", 0):
@@ -273,15 +276,27 @@ def plot_silhouette(
 
 
 def plot_linearity(
-    r2: np.ndarray, ax: Axes | None = None, labels: Sequence[str] | None = None
+    r2: np.ndarray,
+    ax: Axes | None = None,
+    labels: Sequence[str] | None = None,
+    r2_centred: np.ndarray | None = None,
 ) -> Figure:
-    """Bottom-middle: ``(K, K)`` R^2 heat map of :func:`vdgns.metrics.linearity_r2`, annotated."""
+    """Bottom-middle: ``(K, K)`` R^2 heat map of :func:`vdgns.metrics.linearity_r2`, annotated.
+
+    With ``r2_centred`` (the R^2 of the P-dependent part, :func:`vdgns.metrics.
+    linearity_scores`) the map is split: the paper's pooled R^2 above the diagonal, the centred
+    one below it (both matrices are symmetric). Colours are clipped at 0; the numbers are not.
+    """
     fig, ax = _axes(ax, (5.0, 4.2))
     r2 = np.asarray(r2, dtype=float)
     K = r2.shape[0]
+    if r2_centred is not None:
+        lower = np.tril_indices(K, -1)
+        r2 = r2.copy()
+        r2[lower] = np.asarray(r2_centred, dtype=float)[lower]
     labels = list(labels) if labels is not None else list(MATERIALS[:K])
     finite = r2[np.isfinite(r2)]
-    vmin = float(min(finite.min(), 0.9)) if finite.size else 0.0
+    vmin = float(np.clip(finite.min(), 0.0, 0.9)) if finite.size else 0.0
     im = ax.imshow(r2, vmin=vmin, vmax=1.0, cmap="viridis")
     for i in range(K):
         for j in range(K):
@@ -295,7 +310,10 @@ def plot_linearity(
     ax.set_yticks(range(K), labels)
     ax.set_xlabel("Interpolation end material")
     ax.set_ylabel("Interpolation start material")
-    ax.set_title("Linearity of predictions in the encoding")
+    if r2_centred is None:
+        ax.set_title("Linearity of predictions in the encoding")
+    else:
+        ax.set_title("Linearity: pooled R² (paper, above), P-dependent R² (below)", fontsize="medium")
     fig.colorbar(im, ax=ax, label="R² [-]")
     return fig
 
@@ -325,6 +343,36 @@ def plot_friction_sweep(
     ax.set_xlabel("Friction angle [deg]")
     ax.set_ylabel(f"One-step MSE [x{scale:g}]")
     ax.set_title("Friction sweep (water = 0 deg, sand = 45 deg)")
+    ax.legend(fontsize="small", frameon=False)
+    return fig
+
+
+def plot_friction_pc1(
+    angles: np.ndarray,
+    pc1: np.ndarray,
+    rho: float,
+    references: Mapping[str, float] | None = None,
+    reference_std: Mapping[str, float] | None = None,
+    ax: Axes | None = None,
+) -> Figure:
+    """The sweep videos' first principal component of P vs their friction angle (VDGNS).
+
+    One point per sweep video (``angles (K,)`` deg, ``pc1 (K,)``), the Spearman ``rho`` in the
+    title; ``references`` (``{material: mean PC1 of its test videos}``, ``reference_std`` their
+    std) as dashed lines with a band in the material colours: a sweep that reads friction runs
+    from the water line at 0 deg to the sand line at 45 deg.
+    """
+    fig, ax = _axes(ax)
+    ax.scatter(angles, pc1, s=16, color="black", marker="^", label="sweep videos")
+    for m, v in (references or {}).items():
+        c = material_colour(m)
+        ax.axhline(v, ls="--", color=c, label=f"{material_name(m)} (test videos)")
+        s = (reference_std or {}).get(m)
+        if s is not None and np.isfinite(s):
+            ax.axhspan(v - s, v + s, color=c, alpha=0.08, lw=0)
+    ax.set_xlabel("Friction angle [deg]")
+    ax.set_ylabel("PC 1 of P [encoding units]")
+    ax.set_title(f"Sweep videos on PC 1: Spearman rho = {rho:.2f}")
     ax.legend(fontsize="small", frameon=False)
     return fig
 
@@ -485,3 +533,45 @@ def write_rollout_gif(
         optimize=True,
     )
     return path
+
+
+def plot_rollout_diagnostics(
+    summary: Mapping[str, Any],
+    diagnostics: Mapping[str, Mapping[str, Any]],
+    time: np.ndarray,
+    band: str = "std",
+    title: str | None = None,
+) -> Figure:
+    """Three panels over time, per material: W1 (:func:`plot_rollout_error`), the fraction of
+    particles outside the box and the mean height error (predicted minus true mean y).
+
+    Args:
+        summary: the W1 summary of :func:`vdgns.metrics.summarise_rollouts`.
+        diagnostics: ``{"outside": summary, "height_error": summary}`` of the same rollouts.
+        time: ``(T,)`` time of each frame in seconds.
+    """
+    fig = _new_figure((15.0, 4.0))
+    axes = fig.subplots(1, 3)
+    plot_rollout_error(summary, time, ax=axes[0], band=band)
+    time = np.asarray(time, dtype=float)
+    panels = (
+        ("outside", "Particles outside the box [fraction]"),
+        ("height_error", f"Mean height error, predicted - true [{LENGTH_UNIT}]"),
+    )
+    for ax, (key, label) in zip(axes[1:], panels):
+        for m, s in diagnostics.get(key, {}).items():
+            m = material_name(m)
+            mean = np.asarray(s["mean"], dtype=float)
+            c = material_colour(m)
+            ax.plot(time, mean, color=c, lw=1.5, label=m)
+            if band != "none" and band in s:
+                w = np.asarray(s[band], dtype=float)
+                ax.fill_between(time, mean - w, mean + w, color=c, alpha=0.15, lw=0)
+        ax.set_xlabel("Time [s]")
+        ax.set_ylabel(label)
+        ax.legend(fontsize="small")
+    axes[2].axhline(0.0, color="0.5", lw=0.8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig

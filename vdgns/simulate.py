@@ -19,6 +19,11 @@ trajectory given). Writes the trajectory (``.h5`` or ``.npz``: ``positions`` (T,
 predicted frames, ``time`` (T,) in s after the start, ``initial_window`` (C + 1, N, 2),
 ``encoding`` (P,), the ``video`` used, its source and conversions) and a GIF: the video, the
 prediction and, for a test state, the truth, side by side.
+
+For VDGNS it also prints which material P is nearest to, by the P of the run's training videos
+(encoded again from its data set; ``--data-root`` if it moved): the nearest material mean and a
+linear probe's probabilities, with the probe's accuracy on the run's unseen test videos
+(``eval/encoding/linear_acc_test``, logged by :class:`vdgns.callbacks.EncodingProbe`).
 """
 
 from __future__ import annotations
@@ -234,6 +239,7 @@ class TrainedRun:
     params: dict[str, str]
     tags: dict[str, str]
     metadata: dict  # the data set's metadata.json as logged with the run ({} if absent)
+    metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
 
     @property
     def history(self) -> int:
@@ -282,11 +288,15 @@ def load_trained_run(uri: str, run_id: str, device: str = "cpu") -> TrainedRun:
                 Path(client.download_artifacts(run_id, "metadata.json", tmp)).read_text()
             )
     name = str(getattr(model, "model_name", run.data.tags.get("model", "?")))
-    return TrainedRun(run_id, model, name, dict(run.data.params), dict(run.data.tags), metadata)
+    return TrainedRun(
+        run_id, model, name, dict(run.data.params), dict(run.data.tags), metadata,
+        dict(run.data.metrics),
+    )  # fmt: skip
 
 
-def _test_file(trained: TrainedRun, data_root: str | None):
-    """The run's test split, validated, and a clear error when it is not there."""
+def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None = None):
+    """The run's test split, validated (its data set's sha256 verified unless ``verify`` is
+    False), and a clear error when it is not there."""
     from vdgns import schema
 
     root = trained.data_root(data_root)
@@ -298,10 +308,10 @@ def _test_file(trained: TrainedRun, data_root: str | None):
         )
     info = schema.validate(path)
     run_hash, data_meta = trained.tags.get("dataset_hash"), schema.load_metadata(root)
-    if run_hash and str(data_meta.get("dataset_hash")) != run_hash:
+    data_hash = schema.verify_files(root, data_meta, skip=verify is False).dataset_hash
+    if run_hash and data_hash != run_hash:
         print(
-            f"WARNING: {root} has dataset_hash {data_meta.get('dataset_hash')}, the run was "
-            f"trained on {run_hash}",
+            f"WARNING: {root} has dataset_hash {data_hash}, the run was trained on {run_hash}",
             file=sys.stderr,
         )
     return info
@@ -317,33 +327,37 @@ def _check_index(k: int, info, flag: str) -> str:
 
 
 def read_test_video(
-    trained: TrainedRun, k: int, data_root: str | None
+    trained: TrainedRun, k: int, data_root: str | None, verify: bool | None = None
 ) -> tuple[np.ndarray, str, str]:
     """Video (F, 64, 64, 3) uint8 of test trajectory ``k`` (the frames the model trained on)."""
     import h5py
 
-    info = _test_file(trained, data_root)
+    from vdgns import schema
+
+    info = _test_file(trained, data_root, verify)
     name = _check_index(k, info, "--test-video")
     with h5py.File(info.path, "r") as f:
-        video = f[name]["video"][: trained.video_frames()]
+        video = schema.read(f[name]["video"], np.s_[: trained.video_frames()])
     return video, f"{info.path}:{name}/video", info.materials[k]
 
 
 def read_test_state(
-    trained: TrainedRun, k: int, data_root: str | None, n_steps: int
+    trained: TrainedRun, k: int, data_root: str | None, n_steps: int, verify: bool | None = None
 ) -> tuple[np.ndarray, np.ndarray, str, str]:
     """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
     import h5py
 
-    info = _test_file(trained, data_root)
+    from vdgns import schema
+
+    info = _test_file(trained, data_root, verify)
     name = _check_index(k, info, "--test-state")
     t0, c = round(START_TIME / trained.dt), trained.history
     with h5py.File(info.path, "r") as f:
         pos = f[name]["position"]
         if t0 + 1 >= pos.shape[0]:
             raise SimulationError(f"{info.path}: {name} has only {pos.shape[0]} frames")
-        window = np.asarray(pos[t0 - c : t0 + 1]).transpose(1, 0, 2)
-        truth = np.asarray(pos[t0 + 1 : t0 + 1 + n_steps])
+        window = schema.read(pos, np.s_[t0 - c : t0 + 1]).transpose(1, 0, 2)
+        truth = schema.read(pos, np.s_[t0 + 1 : t0 + 1 + n_steps])
     return window, truth, f"{info.path}:{name} at t = {START_TIME:g} s", info.materials[k]
 
 
@@ -396,6 +410,8 @@ class Simulation:
     truth: np.ndarray | None = None  # (T', N, 2), T' <= T, for a test state
     error: np.ndarray | None = None  # (T',) Wasserstein-1 distance to the truth (box units)
     video_notes: list[str] = field(default_factory=list)
+    nearest: dict | None = None  # :func:`nearest_material` of P (VDGNS)
+    nearest_note: str = ""  # why there is none
 
     @property
     def diverged_frame(self) -> int:
@@ -417,29 +433,62 @@ def encode(trained: TrainedRun, video: np.ndarray | None, material: str | None) 
         return model.encode_video(frames)[0].cpu().numpy()
 
 
-def roll(
-    trained: TrainedRun, window: np.ndarray, encoding: np.ndarray, n_steps: int, chunk: int = 25
-):
-    """(n_steps, N, 2) predicted positions; stops early (NaN after) once the state diverged."""
+def nearest_material(
+    trained: TrainedRun, encoding: np.ndarray, data_root: str | None, chunk: int = 16
+) -> tuple[dict | None, str]:
+    """Which material ``encoding`` (P,) is nearest to, by the P of the run's training videos.
+
+    Encodes every training video of the run's data set (the frames it trained on) and applies
+    :func:`vdgns.metrics.nearest_material` (nearest class mean and a linear probe's
+    probabilities). Returns ``(result, "")``, or ``(None, why not)`` without a training split.
+    """
+    import h5py
     import torch
 
-    from vdgns.rollout import rollout
+    from vdgns import metrics, schema
+
+    try:
+        root = trained.data_root(data_root)
+    except SimulationError as e:
+        return None, str(e)
+    path = schema.split_path(root, "train")
+    if not path.exists():
+        return None, f"{path} does not exist: pass --data-root DIR (the run's data set)"
+    info = schema.validate(path)
+    model, frames = trained.model, trained.video_frames()
+    encodings = []
+    with h5py.File(path, "r") as f, torch.no_grad():
+        for i in range(0, len(info.names), chunk):
+            videos = np.stack([f[n]["video"][:frames] for n in info.names[i : i + chunk]])
+            encodings.append(model.encode_video(torch.from_numpy(videos).to(model.device)).cpu())
+    train = torch.cat(encodings).double().numpy()
+    return metrics.nearest_material(train, info.materials, encoding), ""
+
+
+def roll(
+    trained: TrainedRun,
+    window: np.ndarray,
+    encoding: np.ndarray,
+    n_steps: int,
+    walls: bool | None = None,
+):
+    """(n_steps, N, 2) predicted positions; NaN after the state diverged (it stops there).
+
+    ``walls``: the MPM solver's walls in the integrator (:func:`vdgns.rollout.wall_boundary`;
+    None: :data:`vdgns.rollout.WALLS`).
+    """
+    import torch
+
+    from vdgns.rollout import WALLS, rollout
+
+    walls = WALLS if walls is None else walls
 
     model = trained.model
     w = torch.as_tensor(window, dtype=torch.float32, device=model.device)
     batch = torch.zeros(len(w), dtype=torch.long, device=model.device)
     enc = torch.as_tensor(encoding, dtype=torch.float32, device=model.device)[None]
-    out = np.full((n_steps, len(w), 2), np.nan, dtype=np.float32)
-    done = 0
-    while done < n_steps:
-        k = min(chunk, n_steps - done)
-        pos, diverged = rollout(model, w, batch, enc, k)
-        out[done : done + k] = pos.cpu().numpy()
-        done += k
-        if bool(diverged.any()):
-            break
-        w = torch.cat([w, pos.transpose(0, 1)], dim=1)[:, -w.shape[1] :]
-    return out
+    pos, _ = rollout(model, w, batch, enc, n_steps, walls=walls)
+    return pos.cpu().numpy()
 
 
 # --------------------------------------------------------------------------- outputs
@@ -472,6 +521,10 @@ def write_trajectory(path: str | Path, sim: Simulation) -> Path:
         "diverged_frame": sim.diverged_frame,
         "code_version": code_version(),
     }
+    if sim.nearest is not None:
+        info["nearest_material"] = sim.nearest["nearest"]
+        info["probable_material"] = sim.nearest["probable"]
+        info["probability"] = sim.nearest["probability"][sim.nearest["probable"]]
     if path.suffix == ".npz":
         np.savez_compressed(path, **arrays, **{k: np.asarray(v) for k, v in info.items()})
     elif path.suffix in (".h5", ".hdf5"):
@@ -554,10 +607,24 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seconds", type=float, default=3.0, help="simulated time (default 3 s)")
     p.add_argument(
+        "--walls",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the solver's walls in the integrator: a particle stepped beyond a wall goes back on "
+        "it, its velocity into the wall removed (default: vdgns.rollout.WALLS, on)",
+    )
+    p.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
     )
     p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
     p.add_argument("--data-root", default=None, help="data set of --test-* (default: the run's)")
+    p.add_argument(
+        "--data-verify",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="check the data files' sha256 against metadata.json (default on, cached per file "
+        "version); --no-data-verify trusts them unread",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument(
@@ -579,7 +646,8 @@ def choose_video(
     if trained.model_name == "baseline":
         material = args.material or state_material
         if args.test_video is not None and material is None:
-            material = read_test_video(trained, args.test_video, args.data_root)[2]
+            test = read_test_video(trained, args.test_video, args.data_root, args.data_verify)
+            material = test[2]
         if material is None:
             raise SimulationError(
                 f"run {args.run_id} is a baseline run: it takes no video, only the material "
@@ -598,7 +666,9 @@ def choose_video(
         raw, read_notes = read_video_file(args.video)
         source = str(args.video)
     else:
-        raw, source, video_material = read_test_video(trained, args.test_video, args.data_root)
+        raw, source, video_material = read_test_video(
+            trained, args.test_video, args.data_root, args.data_verify
+        )
         read_notes = []
     video, conversions = to_model_video(raw, name=source)
     notes = [f"converted: {c}" for c in conversions] + [f"note: {n}" for n in read_notes]
@@ -625,7 +695,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
 
     if args.test_state is not None:
         window, truth, state_source, state_material = read_test_state(
-            trained, args.test_state, args.data_root, n_steps
+            trained, args.test_state, args.data_root, n_steps, args.data_verify
         )
     else:
         truth, state_material = None, None
@@ -637,7 +707,10 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
         state_source = f"disc centre ({cx:g}, {cy:g}) radius {r:g}, at rest, seed {args.seed}"
 
     encoding = encode(trained, video, material)
-    positions = roll(trained, window, encoding, n_steps)
+    nearest, nearest_note = None, ""
+    if video is not None:
+        nearest, nearest_note = nearest_material(trained, encoding, args.data_root)
+    positions = roll(trained, window, encoding, n_steps, walls=args.walls)
     error = None
     if truth is not None:
         error = wasserstein_curve(truth, positions[: len(truth)])
@@ -655,6 +728,8 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
         truth=truth,
         error=error,
         video_notes=notes,
+        nearest=nearest,
+        nearest_note=nearest_note,
     ), trained
 
 
@@ -672,6 +747,9 @@ def main(argv: list[str] | None = None) -> Simulation:
     for note in sim.video_notes:
         print(f"  {note}")
     print(f"encoding: P = {np.array2string(sim.encoding, precision=3)}")
+    if sim.video is not None:
+        for line in describe_nearest(sim, trained):
+            print(line)
     print(f"state:    {sim.state_source}, {n} particles")
     t = len(sim.positions)
     d = sim.diverged_frame
@@ -687,6 +765,29 @@ def main(argv: list[str] | None = None) -> Simulation:
     gif = write_animation(args.gif or args.out.with_suffix(".gif"), sim, bounds)
     print(f"wrote:    {out}\n          {gif}")
     return sim
+
+
+def describe_nearest(sim: Simulation, trained: TrainedRun) -> list[str]:
+    """The lines ``main`` prints about the material P is nearest to, and how far to trust it."""
+    near = sim.nearest
+    if near is None:
+        return [f"material: not read from P ({sim.nearest_note})"]
+    dist = ", ".join(f"{m} {d:.2f}" for m, d in near["distance"].items())
+    prob = ", ".join(f"{m} {p:.2f}" for m, p in near["probability"].items())
+    acc = trained.metrics.get("eval/encoding/linear_acc_test")
+    chance = trained.metrics.get("eval/encoding/chance")
+    trust = (
+        f"on the run's unseen test videos it is right {acc:.2f} of the time"
+        + (f" (chance {chance:.2f})" if chance is not None else "")
+        if acc is not None
+        else f"how often it is right is not measured: `python -m vdgns.evaluate --run-id "
+        f"{sim.run_id}` logs eval/encoding/linear_acc_test"
+    )
+    return [
+        f"material: P is nearest to {near['nearest']} (distance to each material's mean P of "
+        f"the {near['n_train']} training videos, standardised: {dist})",
+        f"          linear probe on those videos' P: {prob}; {trust}",
+    ]
 
 
 def cli_main(argv: list[str] | None = None) -> int:

@@ -45,6 +45,10 @@ trainer:
     - class_path: vdgns.callbacks.Silhouette
       init_args:
         lengths: [5, 10, 20, 40, 80]
+    - class_path: vdgns.callbacks.EncodingProbe
+      init_args:
+        k: 5
+        C: 1.0
     - class_path: vdgns.callbacks.Linearity
       init_args:
         n_interp: 5
