@@ -58,6 +58,12 @@ def test_one_step_shapes_and_table(name, models, dm):
     assert list(table) == list(MATERIALS)
     assert sum(row["count"] for row in table.values()) == len(ds)
     assert all(row["std"] > 0 and row["ci95"] > 0 for row in table.values())
+    # the 95 % interval: a bootstrap over the material's test trajectories (2 in tiny)
+    for i, row in enumerate(table.values()):
+        sel = res.material == i
+        lo, hi = metrics.bootstrap_mean_ci(res.mse[sel], res.trajectory[sel])
+        assert (row["ci_low"], row["ci_high"]) == (pytest.approx(lo), pytest.approx(hi))
+        assert row["n_trajectories"] == 2 and row["ci_low"] <= row["mean"] <= row["ci_high"]
     if name == "vdgns":
         assert res.encodings.shape == (ds.n_traj, 4)
         assert all(row["encoding_variance"] >= 0 for row in table.values())
@@ -96,6 +102,10 @@ def test_noise_robustness(models, dm):
         assert res.mse[m][1] != res.mse[m][0]  # the noise reaches the inputs
         expected = 100 * (res.mse[m][2] / res.mse[m][0] - 1)
         assert res.increase[m][2] == pytest.approx(expected)
+        # paired bootstrap over the trajectories: level 0 has no spread, the others cover theirs
+        assert res.increase_ci[m][0] == pytest.approx([0.0, 0.0], abs=1e-9)
+        lo, hi = res.increase_ci[m][2]
+        assert lo <= res.increase[m][2] + 1e-9 and res.increase[m][2] - 1e-9 <= hi
     clean = evaluation.one_step(model, dm, state_stride=80).table()
     for m in MATERIALS:
         assert res.mse[m][0] == pytest.approx(clean[m]["mean"], rel=1e-6)
@@ -149,13 +159,14 @@ def test_steps_are_cut_to_the_data(models, dm):
 def test_diverged_rollouts_are_counted_not_averaged(models, dm):
     wild = copy.deepcopy(models["baseline"])
     wild.acc_std.mul_(1e4)  # accelerations 1e4 times too large: particles fly out of the box
-    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, escape=0.5)
+    # (without the walls in the integrator, which would keep every particle in the box)
+    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, escape=0.5, walls=False)
     assert res.diverged.all()
     assert not np.isfinite(res.curves).all(axis=1).any()
     for s in res.summary.values():
         assert s["count"] == 0 and s["n_diverged"] == 2 and np.isnan(s["mean"]).all()
     # by default (as the paper) a rollout that drifts out of the box is still averaged
-    drift = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1)
+    drift = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, walls=False)
     assert not drift.diverged.any() and np.isfinite(drift.curves).all()
     assert drift.curves[:, -1].min() > 1.0  # far out of the unit box, and it shows
     assert sum(s["count"] for s in drift.summary.values()) == drift.curves.shape[0]
@@ -197,6 +208,11 @@ def test_linearity(models, dm):
     assert np.isfinite(res.r2).all() and (res.r2 <= 1).all()
     assert res.off_diagonal().shape == (12,)
     assert res.mean_encodings.shape == (4, 4)
+    # the R^2 of the P-dependent part: same shape and symmetry, never above the pooled one's 1
+    c = res.r2_centred
+    assert c.shape == (4, 4) and np.allclose(c, c.T, equal_nan=True)
+    np.testing.assert_array_equal(np.diag(c), 1.0)
+    assert (res.off_diagonal(centred=True)[np.isfinite(res.off_diagonal(True))] <= 1).all()
 
 
 @pytest.mark.parametrize("name", ["vdgns", "baseline"])

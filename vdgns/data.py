@@ -421,10 +421,18 @@ class VideoStateDataModule(L.LightningDataModule):
         return self._stats_device[key]
 
     def make_batch(
-        self, raw: dict, noise: NoiseConfig | None = None, generator: torch.Generator | None = None
+        self,
+        raw: dict,
+        noise: NoiseConfig | None = None,
+        generator: torch.Generator | None = None,
+        stats: Stats | None = None,
     ) -> Batch:
-        """Graph features (with ``noise`` if given) of a collated batch, on its device."""
-        stats = self.stats_on(raw["window"].device)
+        """Graph features (with ``noise`` if given) of a collated batch, on its device.
+
+        ``stats``: the normalisation statistics of the graph, the model's (``model.stats``, saved
+        with it) wherever there is a model; None: this data set's own (``metadata.json``).
+        """
+        stats = self.stats_on(raw["window"].device) if stats is None else stats
         graph = build_graph(
             raw["window"],
             raw["batch"],
@@ -444,8 +452,12 @@ class VideoStateDataModule(L.LightningDataModule):
         )
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> Batch:
+        """The batch's graph, built with the statistics of the model being trained or evaluated
+        (the ones it de-normalises its predictions with), noisy only while training."""
         training = self.trainer is not None and self.trainer.training
-        return self.make_batch(batch, self.noise if training else None)
+        model = self.trainer.lightning_module if self.trainer is not None else None
+        stats = model.stats if model is not None and hasattr(model, "stats") else None
+        return self.make_batch(batch, self.noise if training else None, stats=stats)
 
 
 def steps_per_epoch(n_states: int, batch_size: int, world_size: int = 1) -> int:

@@ -1,0 +1,210 @@
+"""Rollouts: the walls in the integrator (by hand, with a constant-acceleration model, and on the
+real GNS path with a model trained a few steps on the tiny data), the rollout diagnostics, and
+graphs built from the model's own normalisation statistics."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from vdgns import evaluation, metrics
+from vdgns.data import VideoStateDataModule
+from vdgns.features import NoiseConfig, Stats, velocities
+from vdgns.modules import Baseline
+from vdgns.rollout import advance_window, rollout, wall_boundary
+
+BOUNDS = torch.tensor([[0.0625, 0.9375], [0.0625, 0.9375]])
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_data) -> VideoStateDataModule:
+    return VideoStateDataModule(root=str(tiny_data), batch_size=8)
+
+
+@pytest.fixture(scope="module")
+def baseline(dm) -> Baseline:
+    """A baseline trained for a few steps (real Trainer, no logger)."""
+    L.seed_everything(0)
+    model = Baseline(lr=1e-3)
+    trainer = L.Trainer(
+        max_steps=8,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+    )
+    trainer.fit(model, datamodule=dm)
+    return model.eval()
+
+
+class ConstantAcceleration(torch.nn.Module):
+    """Stands in for the GNS in the integrator test only: every particle accelerates by ``acc``."""
+
+    def __init__(self, acc, stats: Stats) -> None:
+        super().__init__()
+        self.acc, self.stats = torch.tensor(acc), stats
+
+    def predict_acceleration(self, graph, encoding):
+        return self.acc.expand(len(graph.position), 2)
+
+
+def test_wall_boundary_by_hand():
+    pos = torch.tensor([[0.5, 0.05], [0.95, 0.5], [0.5, 0.5], [0.02, 0.97]])
+    vel = torch.tensor([[0.01, -0.02], [0.03, 0.01], [-0.01, -0.01], [0.004, -0.001]])
+    p, v, contact = wall_boundary(pos, vel, BOUNDS)
+    expected_pos = [[0.5, 0.0625], [0.9375, 0.5], [0.5, 0.5], [0.0625, 0.9375]]
+    torch.testing.assert_close(p, torch.tensor(expected_pos))
+    # only the velocity into the wall goes: the floor's -y, the right wall's +x; a particle
+    # beyond the left wall moving back in keeps its +x, one above the top moving down its -y
+    expected_vel = [[0.01, 0.0], [0.0, 0.01], [-0.01, -0.01], [0.004, -0.001]]
+    torch.testing.assert_close(v, torch.tensor(expected_vel))
+    assert contact.tolist() == [[False, True], [True, False], [False, False], [True, True]]
+
+
+def test_advance_window_keeps_the_older_velocities():
+    window = torch.tensor([[[0.5, 0.10], [0.5, 0.09], [0.51, 0.07], [0.52, 0.064]]])  # (1, 4, 2)
+    pos, vel, contact = wall_boundary(
+        torch.tensor([[0.53, 0.055]]), torch.tensor([[0.01, -0.009]]), BOUNDS
+    )
+    nxt = advance_window(window, pos, vel, contact)
+    v_new, v_old = velocities(nxt), velocities(window)
+    torch.testing.assert_close(nxt[:, -1], torch.tensor([[0.53, 0.0625]]))
+    torch.testing.assert_close(v_new[:, 0], torch.tensor([[0.01, 0.0]]))  # the wall's velocity
+    torch.testing.assert_close(v_new[:, 1:], v_old[:, :2])  # the older ones as they were
+    # no contact: the window is shifted and nothing else moves, bit for bit
+    free = advance_window(window, pos, vel, torch.zeros_like(contact))
+    assert torch.equal(free, torch.cat([window[:, 1:], pos[:, None]], dim=1))
+
+
+def test_walls_stop_a_falling_particle(dm):
+    """Constant gravity-like acceleration: with walls the particles land on the floor and stay
+    there with zero vertical velocity; the bare integrator lets them fall through."""
+    stats = dm.stats
+    g = 1e-3  # box units per frame^2
+    model = ConstantAcceleration([0.0, -g], stats)
+    start = torch.tensor([[0.3, 0.2], [0.6, 0.4]])
+    drift = torch.tensor([[0.002, 0.0], [-0.001, 0.0]])  # horizontal velocity, kept throughout
+    window = torch.stack([start - (3 - i) * drift for i in range(4)], dim=1)  # (2, 4, 2)
+    batch = torch.zeros(2, dtype=torch.long)
+    n = 60
+    free, _ = rollout(model, window, batch, torch.zeros(1, 4), n, escape=None, walls=False)
+    walled, diverged = rollout(model, window, batch, torch.zeros(1, 4), n, walls=True)
+    assert not diverged.any()
+    t = torch.arange(1, n + 1, dtype=torch.float32)[:, None]
+    # the bare integrator is x_t = x_0 + v t - g t (t + 1) / 2 (semi-implicit Euler)
+    expected_y = start[:, 1] - g * t * (t + 1) / 2
+    torch.testing.assert_close(free[..., 1], expected_y, atol=5e-5, rtol=0)  # float32 sums
+    assert (free[-1, :, 1] < stats.bounds[1, 0]).all()
+    lo = stats.bounds[1, 0]
+    assert (walled[..., 1] >= lo).all()
+    landed = walled[:, :, 1] == lo
+    first = landed.float().argmax(0)
+    for k in range(2):  # before the floor the same path; after, on the floor for good
+        torch.testing.assert_close(walled[: first[k], k], free[: first[k], k])
+        assert landed[first[k] :, k].all()
+    # horizontal motion goes on untouched by the floor
+    torch.testing.assert_close(walled[..., 0], free[..., 0])
+
+
+def test_walls_on_the_gns_path(baseline, dm):
+    """The real model, accelerations made 1e4 times too large: without walls the particles
+    leave the box; with walls none is outside, at every frame, and the diagnostics say so."""
+    wild = copy.deepcopy(baseline)
+    wild.acc_std.mul_(1e4)
+    free = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=False)
+    walled = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=True)
+    assert not free.walls and walled.walls
+    assert free.outside[:, -1].max() > 0.5
+    assert np.all(walled.outside == 0)
+    for s in walled.diagnostics["outside"].values():
+        np.testing.assert_array_equal(s["mean"], 0.0)
+    lo, hi = wild.stats.bounds[:, 0].numpy(), wild.stats.bounds[:, 1].numpy()
+    for a in walled.animations:
+        assert ((a["pred"] >= lo) & (a["pred"] <= hi)).all()
+    # the first step is the model's own where no particle reaches a wall
+    calm_free = evaluation.rollouts(baseline, dm, steps=3, keep=8, walls=False)
+    calm = evaluation.rollouts(baseline, dm, steps=3, keep=8, walls=True)
+    for a, b in zip(calm_free.animations, calm.animations):
+        inside = ((a["pred"][0] > lo) & (a["pred"][0] < hi)).all(1)
+        np.testing.assert_array_equal(a["pred"][0][inside], b["pred"][0][inside])
+
+
+def test_rollout_diagnostics(baseline, dm):
+    res = evaluation.rollouts(baseline, dm, steps=12, frame_stride=5, keep=8, walls=False)
+    ds = dm.dataset("test")
+    assert res.outside.shape == res.height_error.shape == res.curves.shape
+    box = baseline.stats.bounds.numpy()
+    frames = [0, 5, 10, 11]
+    for r, a in enumerate(res.animations):
+        pred, true = a["pred"][frames], a["true"][frames]
+        out = ((pred < box[:, 0]) | (pred > box[:, 1])).any(2).mean(1)
+        np.testing.assert_allclose(res.outside[r], out)
+        np.testing.assert_allclose(
+            res.height_error[r],
+            pred[..., 1].astype(float).mean(1) - true[..., 1].astype(float).mean(1),
+            rtol=1e-9,
+        )
+    for key in ("outside", "height_error"):
+        summary = res.diagnostics[key]
+        assert sum(s["count"] for s in summary.values()) == ds.n_traj
+        for m, s in summary.items():
+            sel = np.array([metrics.material_name(int(i)) == m for i in res.material])
+            values = res.outside if key == "outside" else res.height_error
+            np.testing.assert_allclose(s["mean"], values[sel].mean(0))
+    table = metrics.rollout_table_markdown(res.time, res.summary, res.diagnostics, at=(1.06, 9))
+    assert "t = 1.06 s" in table and "t = 1.12 s" in table and table.count("| water |") == 3
+
+
+def _other_stats(stats: Stats) -> Stats:
+    """Statistics of 'another data set': every mean shifted, every std doubled."""
+    return replace(
+        stats,
+        **{
+            f"{n}_{s}": getattr(stats, f"{n}_{s}") * (2.0 if s == "std" else 1.0)
+            + (0.01 if s == "mean" else 0.0)
+            for n in ("vel", "acc", "edge", "wall")
+            for s in ("mean", "std")
+        },
+    )
+
+
+def test_graphs_use_the_models_statistics(baseline, tiny_data, dm):
+    """A data module whose metadata differs from the model's: one-step MSE, rollouts and the
+    training batches are built with the model's statistics, not the data module's."""
+    other = VideoStateDataModule(root=str(tiny_data), batch_size=8, noise=NoiseConfig(kind="none"))
+    other.stats = _other_stats(dm.stats)
+    assert not torch.equal(other.stats.vel_std, baseline.stats.vel_std)
+    a = evaluation.one_step(baseline, dm, state_stride=40)
+    b = evaluation.one_step(baseline, other, state_stride=40)
+    np.testing.assert_array_equal(a.mse, b.mse)
+    ra = evaluation.rollouts(baseline, dm, steps=5, keep=2)
+    rb = evaluation.rollouts(baseline, other, steps=5, keep=2)
+    np.testing.assert_array_equal(ra.curves, rb.curves)
+    # training (and validation) batches: their normalised velocities are the model's z-scores
+    model = copy.deepcopy(baseline).train()
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    class Record(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            seen.append((batch.graph.x[:, :2].clone(), batch.graph.velocity.clone()))
+
+    L.Trainer(
+        max_steps=2,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        callbacks=[Record()],
+    ).fit(model, datamodule=other)
+    assert len(seen) == 2
+    mine = model.stats
+    for x, v in seen:
+        torch.testing.assert_close(x, (v - mine.vel_mean) / mine.vel_std)
+    torch.testing.assert_close(model.vel_std, baseline.vel_std)  # the model kept its own
