@@ -18,7 +18,6 @@ the same in any number of DataLoader workers and on every DDP rank.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import NamedTuple
 
 import h5py

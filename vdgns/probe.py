@@ -14,6 +14,13 @@ Logs a run (tag ``kind=probe``) to MLflow: accuracy and silhouette of P on both 
     python -m vdgns.probe                                       # the paper data, 3000 steps
     python -m vdgns.probe --data.root data/tiny --steps 20 --eval-every 10
     python -m vdgns.probe --video_encoder.pixel_offset 0 --lr 1e-5
+    python -m vdgns.probe --data.appearance.kind random          # re-render every draw
+    python -m vdgns.probe --data.appearance.kind random --data.appearance.held_out_backgrounds 3
+
+With ``--data.appearance.kind random`` (:mod:`vdgns.appearance`) every training video drawn is
+re-rendered with a random colour, opacity, background and mirror image, as training does with
+the same option; with held-out backgrounds the accuracy on the test videos that show one of them
+is reported apart (``probe/test_accuracy_held_out_backgrounds``).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import yaml
 from sklearn.metrics import confusion_matrix
 
 from vdgns import metrics, schema, tracking
+from vdgns.appearance import KINDS, AppearanceConfig
 from vdgns.data import DataError, StateDataset, resolve_root
 from vdgns.errors import UsageError, run_main
 from vdgns.evaluation import read_videos
@@ -43,6 +51,7 @@ from vdgns.modules import VideoEncoderConfig
 from vdgns.schema import MATERIALS
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "model" / "vdgns.yaml"
+FIT_CONF = CONF.parent.parent / "fit" / "default.yaml"
 
 
 def load_videos(
@@ -57,13 +66,20 @@ def load_videos(
     return torch.from_numpy(read_videos(ds, range(ds.n_traj), None)), ds.material_index
 
 
+def test_backgrounds(root: Path) -> list[str]:
+    """The background photograph of every test video, in trajectory order."""
+    path = schema.split_path(root, "test")
+    with h5py.File(path, "r") as f:
+        return [str(f[k].attrs["background"]) for k in schema.validate(path).names]
+
+
 def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarray:
     """Six numbers per trajectory from its true particle positions: the final extent in x and y,
     their ratio, and the mean speed, mean |acceleration| and late mean speed after ``first_frame``."""
     with h5py.File(schema.split_path(root, split), "r") as f:
         rows = []
         for k in schema.validate(schema.split_path(root, split)).names:
-            p = f[k]["position"][:]
+            p = schema.read(f[k]["position"])
             v = np.diff(p[first_frame:], axis=0)
             w, h = np.ptp(p[-1, :, 0]), np.ptp(p[-1, :, 1])
             late = np.abs(v[-len(v) // 3 :]).mean()
@@ -87,6 +103,13 @@ def motion_reference(
     return float(clf.score(motion_features(root, "test", first_frame), test_y))
 
 
+def appearance_config(overrides: dict) -> AppearanceConfig:
+    """``conf/fit/default.yaml``'s ``data.appearance`` with ``overrides`` (None values left out)."""
+    base = yaml.safe_load(FIT_CONF.read_text())["data"].get("appearance", {}) or {}
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    return AppearanceConfig(**base)
+
+
 def encoder_config(overrides: dict) -> VideoEncoderConfig:
     """``conf/model/vdgns.yaml``'s video encoder with ``overrides`` (None values left out)."""
     base = yaml.safe_load(CONF.read_text())["model"]["video_encoder"]
@@ -95,7 +118,13 @@ def encoder_config(overrides: dict) -> VideoEncoderConfig:
 
 
 def _int_list(text: str) -> list[int]:
-    return [int(x) for x in text.split(",")]
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def _bool(text: str) -> bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() in ("true", "1")
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -105,6 +134,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--data.root", dest="root", default="data/paper", help="data set folder")
+    p.add_argument(
+        "--data.verify",
+        dest="verify",
+        type=_bool,
+        default=True,
+        metavar="BOOL",
+        help="check the files' sha256 against metadata.json (cached per file version); false "
+        "trusts them unread",
+    )
     p.add_argument("--steps", type=int, default=3000, help="optimiser steps")
     p.add_argument("--batch-size", type=int, default=8, help="videos per step (the paper's 8)")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (VDGNS's 1e-4)")
@@ -117,15 +155,24 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument("--run-name", default=None)
     for f in fields(VideoEncoderConfig):
-        layers = f.name == "frame_layers"
+        layers = f.name in ("frame_layers", "conv_channels")
+        kind = {"pixel_offset": float, "inputs": str}.get(f.name, _int_list if layers else int)
         p.add_argument(
             f"--video_encoder.{f.name}",
             dest=f"ve_{f.name}",
-            type=_int_list if layers else float if f.name == "pixel_offset" else int,
+            type=kind,
             default=None,
             help=f"video encoder {f.name}{' as 256,192,192' if layers else ''}"
             " (default: conf/model/vdgns.yaml)",
         )
+    p.add_argument("--data.appearance.kind", dest="ap_kind", choices=KINDS, default=None)
+    p.add_argument(
+        "--data.appearance.mirror", dest="ap_mirror", type=_bool, default=None, metavar="BOOL"
+    )
+    p.add_argument("--data.appearance.backgrounds", dest="ap_backgrounds", default=None)
+    p.add_argument(
+        "--data.appearance.held_out_backgrounds", dest="ap_held_out_backgrounds", type=int
+    )
     a = p.parse_args(argv)
     for name in ("steps", "batch_size", "eval_every"):
         if getattr(a, name) < 1:
@@ -160,9 +207,20 @@ def main(argv: list[str] | None = None) -> dict:
     a = parse_args(sys.argv[1:] if argv is None else argv)
     root = resolve_root(a.root)
     meta = schema.load_metadata(root)
+    verification = schema.verify_files(root, meta, skip=not a.verify)
     train_v, train_y = load_videos(root, "train", a.video_frames)
     test_v, test_y = load_videos(root, "test", a.video_frames)
     ve = encoder_config({f.name: getattr(a, f"ve_{f.name}") for f in fields(VideoEncoderConfig)})
+    ap = appearance_config({f.name: getattr(a, f"ap_{f.name}") for f in fields(AppearanceConfig)})
+    # the training videos as training re-renders them (None: the stored ones)
+    train_ds = StateDataset(
+        schema.split_path(root, "train"), video_frames=a.video_frames, appearance=ap
+    )
+    restyler = train_ds.restyler
+    held_out = np.zeros(len(test_y), dtype=bool)
+    if restyler is not None and restyler.held_out:
+        held_out = np.array(test_backgrounds(root)) == np.array(restyler.held_out)[:, None]
+        held_out = held_out.any(0)
     torch.manual_seed(a.seed)
     n_classes = len(MATERIALS)
     size, channels = tuple(train_v.shape[2:4]), int(train_v.shape[4])
@@ -186,13 +244,20 @@ def main(argv: list[str] | None = None) -> dict:
                 "kind": "probe",
                 "model": "probe",
                 "dataset": str(root),
-                "dataset_hash": str(meta.get("dataset_hash")),
+                "dataset_hash": verification.dataset_hash,
+                "dataset_verified": str(verification.verified).lower(),
                 "code_version": code_version(),
                 "seed": str(a.seed),
             }
         )
-        params = {k: v for k, v in vars(a).items() if not k.startswith("ve_")}
-        mlflow.log_params({**params, **{f"video_encoder.{k}": v for k, v in asdict(ve).items()}})
+        params = {k: v for k, v in vars(a).items() if not k.startswith(("ve_", "ap_"))}
+        mlflow.log_params(
+            {
+                **params,
+                **{f"video_encoder.{k}": v for k, v in asdict(ve).items()},
+                **{f"data.appearance.{k}": v for k, v in asdict(ap).items()},
+            }
+        )
         t0 = time.perf_counter()
         for step in range(a.steps + 1):
             if step % a.eval_every == 0 or step == a.steps:
@@ -208,6 +273,10 @@ def main(argv: list[str] | None = None) -> dict:
                     "test_silhouette": te["silhouette"],
                     "seconds": time.perf_counter() - t0,
                 }
+                if held_out.any():
+                    row["test_accuracy_held_out_backgrounds"] = float(
+                        (te["pred"][held_out] == test_y[held_out]).mean()
+                    )
                 history.append(row)
                 logged = {f"probe/{k}": v for k, v in row.items() if k != "step"}
                 mlflow.log_metrics(logged, step=step)
@@ -220,7 +289,14 @@ def main(argv: list[str] | None = None) -> dict:
             if step == a.steps:
                 break
             i = torch.randint(0, len(train_v), (a.batch_size,), generator=gen)
-            loss = F.cross_entropy(head(encoder(train_v[i])), y[i])
+            if restyler is None:
+                videos = train_v[i]
+            else:
+                seeds = torch.randint(0, 2**62, (a.batch_size,), generator=gen).tolist()
+                videos = torch.from_numpy(
+                    np.stack([train_ds.read_video(k, s) for k, s in zip(i.tolist(), seeds)])
+                )
+            loss = F.cross_entropy(head(encoder(videos)), y[i])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
