@@ -122,6 +122,17 @@ def test_plot_linearity_heat_map_annotated() -> None:
     assert [t.get_text() for t in ax.get_xticklabels()] == list(MATERIALS)
 
 
+def test_plot_linearity_split_with_the_centred_r2() -> None:
+    pooled, centred = np.full((4, 4), 0.98), np.full((4, 4), -7.25)
+    np.fill_diagonal(pooled, 1.0)
+    np.fill_diagonal(centred, 1.0)
+    ax = P.plot_linearity(pooled, r2_centred=centred).axes[0]
+    texts = np.array([t.get_text() for t in ax.texts]).reshape(4, 4)  # row by row
+    assert texts[0, 1] == texts[2, 3] == "0.980"  # above the diagonal: the paper's
+    assert texts[1, 0] == texts[3, 2] == "-7.250"  # below: the P-dependent part
+    assert (np.diag(texts) == "1.000").all() and "P-dependent" in ax.get_title()
+
+
 def test_plot_friction_sweep() -> None:
     a = np.linspace(0, 45, 15)
     fig = P.plot_friction_sweep(a, 1e-8 * (2 + a / 45), 1e-9 * np.ones(15),
