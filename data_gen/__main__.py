@@ -46,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--shard", type=parse_shard, help="make only shard I of N (then --merge)")
     p.add_argument("--merge", action="store_true", help="join the parts made by shards")
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        default=None,
+        help="when another generator is writing the same folder, wait for it instead of stopping",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="override any preset value")
     return p
@@ -59,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             "out": args.out,
             "seed": args.seed,
             "jobs": args.jobs,
+            "wait": args.wait,
             "video.backgrounds": args.backgrounds,
         }
         extra = [f"{k}={v}" for k, v in named.items() if v is not None]

@@ -41,7 +41,7 @@ def test_missing_folder_and_split(tmp_path, data_copy):
     (data_copy / "test.h5").unlink()
     dm = VideoStateDataModule(root=str(data_copy))
     with pytest.raises(DataError, match=r"test.h5 is missing.*no 'test' split.*make data"):
-        dm.setup("fit")
+        dm.setup("test")
 
 
 def test_other_schema_version_and_truncated(data_copy):
@@ -77,7 +77,8 @@ def test_wrong_video_and_nan_positions(data_copy):
         del f["00001/video"]
         f["00001/video"] = video
         f["00002/position"][150, 3] = np.nan
-    dm = VideoStateDataModule(root=str(data_copy))
+    # edited on purpose: past the sha256 check (test_data_integrity.py) to the reader's own
+    dm = VideoStateDataModule(root=str(data_copy), verify=False)
     with pytest.raises(DataError, match="trajectory 00002 has non-finite positions"):
         dm.setup("fit")
 
@@ -89,10 +90,10 @@ def test_material_without_videos_to_pair_with(data_copy):
         for k in waters[1:]:
             del f[k]
         f.attrs["n_trajectories"] = len(f.keys())
-    dm = VideoStateDataModule(root=str(data_copy))
+    dm = VideoStateDataModule(root=str(data_copy), verify=False)  # edited on purpose
     with pytest.raises(DataError, match="material 'water' has a single trajectory.*pairing='any'"):
         dm.setup("test")
-    VideoStateDataModule(root=str(data_copy), pairing="any").setup("test")  # the fix works
+    VideoStateDataModule(root=str(data_copy), pairing="any", verify=False).setup("test")
 
 
 def test_fewer_frames_than_history(data_copy):

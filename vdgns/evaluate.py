@@ -50,6 +50,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
     p.add_argument("--data-root", default=None, help="data folder (default: the run's data.root)")
     p.add_argument(
+        "--data-verify",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="check the data files' sha256 against metadata.json (default: the data module's, "
+        "on; cached per file version); --no-data-verify trusts them unread",
+    )
+    p.add_argument(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
     )
     p.add_argument(
@@ -150,12 +157,18 @@ def _param_value(text: str):
         return text
 
 
-def datamodule_from_run(params: dict[str, str], root: str | None):
-    """The run's :class:`VideoStateDataModule` (its ``data.*`` parameters), at ``root`` if given."""
+def datamodule_from_run(params: dict[str, str], root: str | None, verify: bool | None = None):
+    """The run's :class:`VideoStateDataModule` (its ``data.*`` parameters), at ``root`` if given.
+
+    Whether the files are verified is this evaluation's choice (``verify``, default the data
+    module's), never the training run's.
+    """
     from vdgns.data import DataError, VideoStateDataModule, resolve_root
 
-    kwargs = {}
+    kwargs = {} if verify is None else {"verify": verify}
     for name in inspect.signature(VideoStateDataModule.__init__).parameters:
+        if name == "verify":
+            continue
         if name == "noise":
             noise = {
                 k.split(".", 2)[2]: _param_value(v)
@@ -204,7 +217,13 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     run = tracking.get_run(uri, args.run_id)
     tags = run.data.tags
     preset = args.preset or (tags.get("preset") if tags.get("preset") in PRESETS else "paper")
-    dm = datamodule_from_run(run.data.params, args.data_root)
+    dm = datamodule_from_run(run.data.params, args.data_root, args.data_verify)
+    if tags.get("dataset_hash") not in (None, dm.dataset_hash):
+        print(
+            f"WARNING: {dm.root} is data set {dm.dataset_hash}, the run trained on "
+            f"{tags['dataset_hash']}",
+            file=sys.stderr,
+        )
     model = load_model(uri, run, args.checkpoint)
 
     import lightning as L

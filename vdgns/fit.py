@@ -200,6 +200,13 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 f"resume it with --model {previous.data.tags.get('model')}"
             )
         run_id = previous.info.run_id
+        trained_on = previous.data.tags.get("dataset_hash")
+        if trained_on and trained_on != dm.dataset_hash:
+            raise UsageError(
+                f"run {run_id} trained on data set {trained_on}, but {dm.root} is "
+                f"{dm.dataset_hash}: resume it on the data it started with (--data.root), or "
+                f"start a new run without --resume"
+            )
         ckpt_path = ckpt_root / previous.info.experiment_id / run_id / "last.ckpt"
         if not ckpt_path.exists():
             raise UsageError(
@@ -213,7 +220,8 @@ def run(cli, model_name: str, preset: str) -> str | None:
         "model": model_name,
         "preset": str(meta.get("preset", preset)),
         "dataset": str(dm.root),
-        "dataset_hash": str(meta.get("dataset_hash")),
+        "dataset_hash": dm.dataset_hash,  # of the files as verified (metadata.json's if skipped)
+        "dataset_verified": str(dm.verification.verified).lower(),
         "seed": str(seed),
         "code_version": code_version(),
         **cfg.mlflow.tags,

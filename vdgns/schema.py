@@ -125,14 +125,16 @@ def read(ds: h5py.Dataset, selection=()) -> np.ndarray:
     except OSError as e:
         name = ds.name.strip("/")
         traj, _, key = name.partition("/")
+        # HDF5 reports a failed checksum as "filter returned failure" (Fletcher-32 is our only filter)
+        checksum = ds.fletcher32 and ("filter" in str(e) or "fletcher32" in str(e).lower())
         why = (
             "fails its Fletcher-32 checksum (the bytes on disk changed after it was written)"
-            if "fletcher32" in str(e).lower()
+            if checksum
             else f"cannot be read ({e})"
         )
         raise SchemaError(
             f"{ds.file.filename}: trajectory {traj} ({key or name}) {why}: delete the file and "
-            f"{REGENERATE} (the generator remakes only missing files)"
+            f"{REGENERATE}; the generator remakes only missing files"
         ) from None
 
 
@@ -354,6 +356,7 @@ def _read_cache(root: Path) -> dict:
 def _write_cache(root: Path, cache: dict) -> None:
     """Write the cache atomically (a unique temporary file, renamed) where it can be written."""
     for path in _cache_paths(root):
+        tmp = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".partial")
@@ -363,7 +366,8 @@ def _write_cache(root: Path, cache: dict) -> None:
             os.replace(tmp, path)
             return
         except OSError:
-            continue
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)
 
 
 @dataclass
@@ -418,11 +422,10 @@ def verify_files(
         if sha != entry.get("sha256"):
             preset = meta.get("preset", "<preset>")
             raise SchemaError(
-                f"{path} does not match {root / METADATA_FILE} (sha256 {sha[:12]}..., recorded "
-                f"{str(entry.get('sha256'))[:12]}...): it was changed after it was made. Delete it "
-                f"and run `python -m data_gen --preset {preset} --out {root}` again, with the "
-                f"overrides it was made with if any (metadata.json 'config'): the generator "
-                f"remakes only missing files"
+                f"{path} was changed after it was made (sha256 {sha[:12]}..., {METADATA_FILE} "
+                f"records {str(entry.get('sha256'))[:12]}...): delete it and run `python -m "
+                f"data_gen --preset {preset} --out {root}` again (with the overrides it was made "
+                f"with, if any: {METADATA_FILE} 'config'), which remakes only missing files"
             )
     if fresh != cache:
         _write_cache(root, fresh)

@@ -11,8 +11,6 @@ inputs and targets (``vdgns.features`` builds them in torch; a test checks both 
 
 from __future__ import annotations
 
-import hashlib
-import os
 from collections.abc import Iterable
 
 import numpy as np
@@ -89,11 +87,3 @@ def dataset_statistics(
     for name, m in (("vel", vel), ("acc", acc), ("edge", edge), ("wall", wall)):
         out[f"{name}_mean"], out[f"{name}_std"] = m.result()
     return out
-
-
-def file_sha256(path: str | os.PathLike, block: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
