@@ -7,6 +7,10 @@ Examples::
     python -m data_gen --preset paper seed=1 splits.train.per_material=60
     python -m data_gen --preset paper --shard 0/4          # one of 4 machines / array tasks
     python -m data_gen --preset paper --merge              # join the shards
+    python -m data_gen --preset tiny --wait                # after the generator already writing data/tiny
+
+One generator writes a folder at a time (a lock on ``<out>/.lock``); another one stops at once,
+naming the process that holds it, or with ``--wait`` waits for it.
 """
 
 from __future__ import annotations

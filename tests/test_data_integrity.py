@@ -403,3 +403,33 @@ def test_killed_generator_leaves_no_lock(tmp_path):
     t0 = time.perf_counter()
     with output_lock(out, "the rerun"):
         assert time.perf_counter() - t0 < 0.5
+
+
+def test_every_entry_point_verifies(tiny_runs, data_copy, tmp_path, monkeypatch):
+    """evaluate, simulate and the probe check the files too, and each can be told not to."""
+    import mlflow
+
+    from vdgns import evaluate, probe, simulate
+
+    alter(data_copy)
+    uri, changed = tiny_runs["uri"], "train.h5 was changed after it was made"
+    with pytest.raises(schema.SchemaError, match=changed):
+        evaluate.main(["--run-id", tiny_runs["baseline"], "--tracking-uri", uri,
+                       "--data-root", str(data_copy)])  # fmt: skip
+    sim = ["--run-id", tiny_runs["vdgns"], "--tracking-uri", uri, "--seconds", "0.05",
+           "--test-state", "1", "--test-video", "2", "--data-root", str(data_copy),
+           "--out", str(tmp_path / "sim.npz")]  # fmt: skip
+    with pytest.raises(schema.SchemaError, match=changed):
+        simulate.main(sim)
+    simulate.main([*sim, "--no-data-verify"])
+    assert (tmp_path / "sim.npz").exists()
+
+    monkeypatch.chdir(tmp_path)
+    args = ["--data.root", str(data_copy), "--steps", "1", "--eval-every", "1",
+            "--tracking-uri", f"sqlite:///{tmp_path}/probe.db"]  # fmt: skip
+    with pytest.raises(schema.SchemaError, match=changed):
+        probe.main(args)
+    probe.main([*args, "--data.verify", "false"])
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/probe.db")
+    (run,) = client.search_runs([client.get_experiment_by_name("vdgns-probe").experiment_id])
+    assert run.data.tags["dataset_verified"] == "false"

@@ -1,0 +1,126 @@
+"""``python -m data_gen.checksum_cost [--data data/paper]``: what the integrity checks cost.
+
+1. Fletcher-32: the training split rewritten twice into a temporary folder, with the layout of
+   files made before the filter (contiguous datasets) and with the generator's own
+   (:func:`vdgns.schema.write_trajectory`: chunked, Fletcher-32), then the size of each and the
+   time of the reads training makes (:class:`vdgns.data.StateDataset`: a state window of C + 2
+   frames, a whole video) and of a whole trajectory's positions (statistics, rollouts).
+2. sha256 verification (:func:`vdgns.schema.verify_files`) of the data folder: the first open
+   (read from disk: the files are evicted from the page cache first, where the OS allows it;
+   and from the page cache), then a cached open.
+
+Times are the best of ``--repeats`` passes (the machine may be shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from vdgns import schema
+
+
+def rewrite(src: Path, dst: Path, checksums: bool) -> None:
+    """``src`` with every dataset contiguous (``checksums=False``) or as the generator writes it."""
+    with h5py.File(src, "r") as s, h5py.File(dst, "w") as d:
+        d.attrs.update(s.attrs)
+        for name in s:
+            if checksums:
+                traj = schema.read_trajectory(s, name)
+                schema.write_trajectory(d, int(name), traj)
+            else:
+                g = d.create_group(name)
+                for key in s[name]:
+                    g.create_dataset(key, data=schema.read(s[name][key]))
+            d[name].attrs.update(s[name].attrs)
+
+
+def evict(path: Path) -> bool:
+    """Drop ``path`` from the page cache (its next read comes from disk); False if not possible."""
+    if not hasattr(os, "posix_fadvise"):
+        return False
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        return True
+    finally:
+        os.close(fd)
+
+
+def read_times(path: Path, n_windows: int, n_videos: int, repeats: int) -> dict[str, float]:
+    from vdgns.data import StateDataset
+
+    ds = StateDataset(path)
+    rng = np.random.default_rng(0)
+    states = rng.integers(0, len(ds), n_windows)
+    videos = rng.integers(0, ds.n_traj, n_videos)
+    best = {"window": np.inf, "video": np.inf, "positions": np.inf}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in states:
+            ds.read_window(*ds.state(int(i)))
+        t1 = time.perf_counter()
+        for k in videos:
+            ds.read_video(int(k))
+        t2 = time.perf_counter()
+        for k in range(ds.n_traj):
+            schema.read(ds.file[ds.names[k]]["position"])
+        t3 = time.perf_counter()
+        best["window"] = min(best["window"], (t1 - t0) / n_windows)
+        best["video"] = min(best["video"], (t2 - t1) / n_videos)
+        best["positions"] = min(best["positions"], (t3 - t2) / ds.n_traj)
+    return best
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m data_gen.checksum_cost", description=__doc__)
+    p.add_argument("--data", type=Path, default=Path("data/paper"), help="a data folder")
+    p.add_argument("--windows", type=int, default=5000, help="state windows read per pass")
+    p.add_argument("--videos", type=int, default=500, help="videos read per pass")
+    p.add_argument("--repeats", type=int, default=5)
+    a = p.parse_args(argv)
+    train = schema.split_path(a.data, "train")
+    schema.validate(train)
+
+    print(f"Fletcher-32: {train} rewritten both ways")
+    print(f"  {'layout':<34} {'MB':>8} {'window':>10} {'video':>9} {'positions':>10}")
+    with tempfile.TemporaryDirectory(dir=a.data.parent) as tmp:
+        rows = {}
+        for label, checksums in (("contiguous (before)", False), ("chunked + Fletcher-32", True)):
+            out = Path(tmp) / f"{checksums}.h5"
+            rewrite(train, out, checksums)
+            rows[label] = (out.stat().st_size, read_times(out, a.windows, a.videos, a.repeats))
+        for label, (size, t) in rows.items():
+            print(
+                f"  {label:<34} {size / 1e6:8.2f} {1e6 * t['window']:8.1f} us "
+                f"{1e3 * t['video']:6.3f} ms {1e3 * t['positions']:7.3f} ms"
+            )
+
+    files = [a.data / e["file"] for e in schema.load_metadata(a.data)["splits"].values()]
+    mb = sum(f.stat().st_size for f in files) / 1e6
+    cache = a.data / schema.VERIFIED_FILE
+    saved = cache.read_bytes() if cache.exists() else None
+    print(f"sha256 verification of {a.data} ({len(files)} files, {mb:.0f} MB)")
+    try:
+        for label, cold in (("first open, from disk", True), ("first open, page cache", False)):
+            cache.unlink(missing_ok=True)
+            if cold and not all(evict(f) for f in files):
+                continue
+            v = schema.verify_files(a.data)
+            print(f"  {label:<26} {v.seconds:8.3f} s  ({mb / v.seconds:5.0f} MB/s)")
+        v = schema.verify_files(a.data)
+        print(f"  {'cached open':<26} {1e3 * v.seconds:8.3f} ms (files hashed: {len(v.hashed)})")
+    finally:
+        if saved is not None:
+            cache.write_bytes(saved)
+
+
+if __name__ == "__main__":
+    main()
