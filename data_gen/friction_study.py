@@ -74,6 +74,25 @@ def table(results: dict[float, dict[str, np.ndarray]]) -> str:
     return "\n".join(lines)
 
 
+def trend(results: dict[float, dict[str, np.ndarray]]) -> str:
+    """Per mu: Spearman rho of the angle with the mean final width and height over its discs,
+    and how many of the steps between consecutive angles narrow the sand."""
+    from scipy.stats import spearmanr
+
+    lines = []
+    for mu, r in results.items():
+        angles = np.unique(r["angle"])
+        width = np.array([r["width"][r["angle"] == a].mean() for a in angles])
+        height = np.array([r["height"][r["angle"] == a].mean() for a in angles])
+        lines.append(
+            f"mu = {mu:g}: rho(angle, width) = {spearmanr(angles, width).statistic:+.2f}, "
+            f"rho(angle, height) = {spearmanr(angles, height).statistic:+.2f}, "
+            f"width {width.max() - width.min():.3f} from narrowest to widest, "
+            f"{int((np.diff(width) < 0).sum())} of {len(width) - 1} steps narrower"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--preset", default="paper")
@@ -92,6 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"mu = {mu:g}: {len(results[mu]['angle'])} trajectories in "
               f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
     print(table(results))
+    print(trend(results))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(

@@ -232,6 +232,19 @@ def test_val_split_added_to_a_folder_made_before_it(tmp_path):
     seeds = {s: {s2.seed for s2 in specs} for s, specs in plan(cfg).items()}
     assert not seeds["val"] & (seeds["train"] | seeds["test"] | seeds["sweep"])
     assert VideoStateDataModule(root=str(out)).dataset("val").n_traj == 8
+    # the sweep split's own solver settings (a rough floor) are the ones its file was made with
+    from data_gen import mpm
+
+    (spec,) = plan(cfg)["sweep"]
+    solver = mpm.MPMConfig(**cfg["solver"])
+    disc = mpm.sample_disc(
+        np.random.default_rng(spec.seed), solver, spec.material, spec.friction_angle
+    )
+    stored = positions(out, "sweep")["00000"]
+    rough = mpm.MPMConfig(**{**cfg["solver"], "wall_friction": 1.0})
+    assert load_preset("tiny")["splits"]["sweep"]["solver"] == {"wall_friction": 1.0}
+    assert np.array_equal(mpm.simulate([disc], cfg["n_frames"], rough)[0], stored)
+    assert not np.array_equal(mpm.simulate([disc], cfg["n_frames"], solver)[0], stored)
     # the solver option changes what a file holds: an existing file is then never reused
     with pytest.raises(GenerationError, match="differs in: solver.wall_friction"):
         generate(tiny_config(out, *small, "solver.wall_friction=0.5"), progress=False)

@@ -117,6 +117,7 @@ def test_config_defaults() -> None:
     assert cfg.substeps == 8
     assert cfg.dt == pytest.approx(1.25e-3)
     assert cfg.bounds == ((1 / 16, 15 / 16), (1 / 16, 15 / 16))
+    assert cfg.wall_friction == 0.0  # frictionless walls: the data sets made before the option
     mu0, lam0 = cfg.lame
     assert mu0 == pytest.approx(1e6 / 2.4)
     assert lam0 == pytest.approx(1e6 * 0.2 / (1.2 * 0.6))
