@@ -202,6 +202,27 @@ def test_random_walk_noise_is_deepminds(dm):
     torch.testing.assert_close(g.velocity, vel[:, 0], atol=1e-9, rtol=1e-5)
 
 
+def test_gaussian_noise_with_corrected_target(dm):
+    """``correct_target``: the paper's velocity noise, the target corrected so that the step
+    integrated from the noisy velocity is the true one; off (the paper's), the target is clean."""
+    ds = dm.dataset("train")
+    raw = collate([ds[i * ds.n_traj] for i in range(4)])
+    w = raw["window"]
+    true_step = (w[:, -1] - w[:, -2]) + raw["target"]
+    for correct in (True, False):
+        noise = NoiseConfig(kind="gaussian", correct_target=correct)
+        g = build_graph(
+            w, raw["batch"], dm.stats, raw["target"], noise, torch.Generator().manual_seed(0)
+        )
+        assert not torch.allclose(g.velocity, w[:, -1] - w[:, -2])  # the velocity is noisy
+        nxt, _ = semi_implicit_euler(g.position, g.velocity, g.target)
+        if correct:
+            torch.testing.assert_close(nxt - g.position, true_step, atol=1e-6, rtol=0)
+        else:
+            assert torch.equal(g.target, raw["target"])
+    assert NoiseConfig(correct_target=True).scaled(0.5).correct_target
+
+
 def test_normalisation(dm):
     stats = dm.stats
     a = torch.randn(100, 2) * 1e-3

@@ -76,6 +76,11 @@ class NoiseConfig:
     ``wall_std`` on the wall distances (the authors' code). ``random_walk``: DeepMind's random walk on
     the input velocities (std ``random_walk_std`` at the newest one), integrated into the positions
     (:func:`random_walk_noise`), with the target corrected so that the model learns to undo it.
+
+    ``correct_target`` (gaussian only): the target is corrected for the noise of the newest input
+    velocity, a_t - n_t, so that the predicted step restores the true velocity x_{t+1} - x_t
+    (the random walk's correction applied to the paper's noise); off, as the paper: clean targets,
+    which teach the model to ignore velocities smaller than the noise.
     """
 
     kind: str = "gaussian"  # "gaussian" | "random_walk" | "none"
@@ -83,6 +88,7 @@ class NoiseConfig:
     velocity_std: float = 0.002
     wall_std: float = 0.0
     random_walk_std: float = 6.7e-4
+    correct_target: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("gaussian", "random_walk", "none"):
@@ -98,6 +104,7 @@ class NoiseConfig:
             self.velocity_std * fraction,
             self.wall_std * fraction,
             self.random_walk_std * fraction,
+            self.correct_target,
         )
 
 
@@ -178,7 +185,10 @@ def build_graph(
             target = target - walk[:, -1] + walk[:, -2]
     vel = velocities(window)  # (N, C, 2)
     if noise is not None and noise.kind == "gaussian" and noise.velocity_std > 0:
-        vel = vel + randn_like(vel) * noise.velocity_std
+        vel_noise = randn_like(vel) * noise.velocity_std
+        vel = vel + vel_noise
+        if noise.correct_target and target is not None:  # v_t + n_t + a_t - n_t = v_{t+1}
+            target = target - vel_noise[:, 0]
     pos = window[:, -1].contiguous()
     wall = wall_distances(pos, stats.bounds, stats.radius)
     if noise is not None and noise.kind == "gaussian" and noise.wall_std > 0:

@@ -76,6 +76,7 @@ data:
     edge_std: 0.05
     velocity_std: 0.002
     wall_std: 0.0
+    correct_target: false     # the paper's clean targets; true: corrected for the velocity noise
   val_split: val              # val/* and checkpoint selection on a split of its own, not on test
   val_state_stride: 10
   num_workers: 0
