@@ -54,28 +54,32 @@ def evict(path: Path) -> bool:
         os.close(fd)
 
 
-def read_times(path: Path, n_windows: int, n_videos: int, repeats: int) -> dict[str, float]:
+def read_times(
+    paths: list[Path], n_windows: int, n_videos: int, repeats: int
+) -> list[dict[str, float]]:
+    """Best time per read of each file's datasets, the files taking turns in every pass."""
     from vdgns.data import StateDataset
 
-    ds = StateDataset(path)
+    sets = [StateDataset(path) for path in paths]
     rng = np.random.default_rng(0)
-    states = rng.integers(0, len(ds), n_windows)
-    videos = rng.integers(0, ds.n_traj, n_videos)
-    best = {"window": np.inf, "video": np.inf, "positions": np.inf}
+    states = rng.integers(0, len(sets[0]), n_windows)
+    videos = rng.integers(0, sets[0].n_traj, n_videos)
+    best = [{"window": np.inf, "video": np.inf, "positions": np.inf} for _ in paths]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for i in states:
-            ds.read_window(*ds.state(int(i)))
-        t1 = time.perf_counter()
-        for k in videos:
-            ds.read_video(int(k))
-        t2 = time.perf_counter()
-        for k in range(ds.n_traj):
-            schema.read(ds.file[ds.names[k]]["position"])
-        t3 = time.perf_counter()
-        best["window"] = min(best["window"], (t1 - t0) / n_windows)
-        best["video"] = min(best["video"], (t2 - t1) / n_videos)
-        best["positions"] = min(best["positions"], (t3 - t2) / ds.n_traj)
+        for ds, b in zip(sets, best):
+            t0 = time.perf_counter()
+            for i in states:
+                ds.read_window(*ds.state(int(i)))
+            t1 = time.perf_counter()
+            for k in videos:
+                ds.read_video(int(k))
+            t2 = time.perf_counter()
+            for k in range(ds.n_traj):
+                schema.read(ds.file[ds.names[k]]["position"])
+            t3 = time.perf_counter()
+            b["window"] = min(b["window"], (t1 - t0) / n_windows)
+            b["video"] = min(b["video"], (t2 - t1) / n_videos)
+            b["positions"] = min(b["positions"], (t3 - t2) / ds.n_traj)
     return best
 
 
@@ -85,37 +89,46 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--windows", type=int, default=5000, help="state windows read per pass")
     p.add_argument("--videos", type=int, default=500, help="videos read per pass")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--sha256-only", action="store_true", help="only the sha256 verification")
     a = p.parse_args(argv)
+    if not a.sha256_only:
+        fletcher32_cost(a)
+    sha256_cost(a.data)
+
+
+def fletcher32_cost(a: argparse.Namespace) -> None:
     train = schema.split_path(a.data, "train")
     schema.validate(train)
-
     print(f"Fletcher-32: {train} rewritten both ways")
     print(f"  {'layout':<34} {'MB':>8} {'window':>10} {'video':>9} {'positions':>10}")
     with tempfile.TemporaryDirectory(dir=a.data.parent) as tmp:
-        rows = {}
-        for label, checksums in (("contiguous (before)", False), ("chunked + Fletcher-32", True)):
-            out = Path(tmp) / f"{checksums}.h5"
-            rewrite(train, out, checksums)
-            rows[label] = (out.stat().st_size, read_times(out, a.windows, a.videos, a.repeats))
-        for label, (size, t) in rows.items():
+        layouts = {"contiguous (before)": False, "chunked + Fletcher-32": True}
+        paths = [Path(tmp) / f"{checksums}.h5" for checksums in layouts.values()]
+        for path, checksums in zip(paths, layouts.values()):
+            rewrite(train, path, checksums)
+        times = read_times(paths, a.windows, a.videos, a.repeats)
+        for label, path, t in zip(layouts, paths, times):
+            size = path.stat().st_size
             print(
                 f"  {label:<34} {size / 1e6:8.2f} {1e6 * t['window']:8.1f} us "
                 f"{1e3 * t['video']:6.3f} ms {1e3 * t['positions']:7.3f} ms"
             )
 
-    files = [a.data / e["file"] for e in schema.load_metadata(a.data)["splits"].values()]
+
+def sha256_cost(data: Path) -> None:
+    files = [data / e["file"] for e in schema.load_metadata(data)["splits"].values()]
     mb = sum(f.stat().st_size for f in files) / 1e6
-    cache = a.data / schema.VERIFIED_FILE
+    cache = data / schema.VERIFIED_FILE
     saved = cache.read_bytes() if cache.exists() else None
-    print(f"sha256 verification of {a.data} ({len(files)} files, {mb:.0f} MB)")
+    print(f"sha256 verification of {data} ({len(files)} files, {mb:.0f} MB)")
     try:
         for label, cold in (("first open, from disk", True), ("first open, page cache", False)):
             cache.unlink(missing_ok=True)
             if cold and not all(evict(f) for f in files):
                 continue
-            v = schema.verify_files(a.data)
+            v = schema.verify_files(data)
             print(f"  {label:<26} {v.seconds:8.3f} s  ({mb / v.seconds:5.0f} MB/s)")
-        v = schema.verify_files(a.data)
+        v = schema.verify_files(data)
         print(f"  {'cached open':<26} {1e3 * v.seconds:8.3f} ms (files hashed: {len(v.hashed)})")
     finally:
         if saved is not None:
