@@ -76,6 +76,17 @@ def test_plot_rollout_error_bands_and_colours() -> None:
         P.plot_rollout_error(_summary(T), time[:-1])
 
 
+def test_rollout_band_is_the_bootstrap_interval() -> None:
+    time = 1.0 + 0.01 * np.arange(5)
+    mean = np.linspace(0.1, 0.5, 5)
+    s = {"water": {"mean": mean, "std": 0.0 * mean, "ci95": 0.0 * mean, "count": 3,
+                   "ci_low": mean - 0.05, "ci_high": mean + 0.2, "n_diverged": 0}}  # fmt: skip
+    ax = P.plot_rollout_error(s, time).axes[0]  # band "ci95" by default: ci_low .. ci_high
+    y = ax.collections[0].get_paths()[0].vertices[:, 1]
+    assert y.min() == pytest.approx(0.05) and y.max() == pytest.approx(0.7)
+    assert "ci95" in ax.get_title()
+
+
 def test_plot_latent_kde_with_sweep_overlay() -> None:
     pts, labels = _latent()
     fig = P.plot_latent_kde(pts, labels)

@@ -126,7 +126,7 @@ def plot_rollout_error(
     summaries: Mapping[str, Any],
     time: np.ndarray,
     ax: Axes | None = None,
-    band: str = "std",
+    band: str = "ci95",
 ) -> Figure:
     """Top-middle: mean Wasserstein distance vs time, with a band, per material and model.
 
