@@ -404,10 +404,22 @@ def generate(cfg: dict, shard: tuple[int, int] | None = None, progress: bool = T
         return _generate(cfg, out, shard, progress)
 
 
+def verify_existing(out: Path) -> None:
+    """The files already in ``out`` must still be what its ``metadata.json`` recorded: a rerun
+    would otherwise say "nothing to do" over a changed file, or bless it in a new metadata.json."""
+    if not (out / schema.METADATA_FILE).exists():
+        return
+    try:
+        schema.verify_files(out)
+    except schema.SchemaError as e:
+        raise GenerationError(str(e)) from None
+
+
 def _generate(cfg: dict, out: Path, shard: tuple[int, int] | None, progress: bool) -> dict:
     from tqdm import tqdm
 
     t0 = time.perf_counter()
+    verify_existing(out)
     finished = {s for s in cfg["splits"] if check_existing(cfg, out, s)}
     done = _check_parts(cfg, out)
     work = [
@@ -454,9 +466,11 @@ def merge(cfg: dict) -> dict:
 
 
 def _merge(cfg: dict, out: Path) -> dict:
+    verify_existing(out)
     done = _check_parts(cfg, out) if (out / PARTS).exists() else set()
     all_chunks = chunks(cfg)
     files = {}
+    meta_path = out / schema.METADATA_FILE
     for split in cfg["splits"]:
         if check_existing(cfg, out, split):
             continue
@@ -477,9 +491,11 @@ def _merge(cfg: dict, out: Path) -> dict:
                     for name in src:
                         src.copy(src[name], dst, name)
             schema.write_file_attrs(dst, split, n, identity(cfg), code_version())
+        # metadata.json describes the files: gone from the first new one until rewritten below,
+        # so a run killed in between leaves none (the rerun writes it) rather than a stale one
+        meta_path.unlink(missing_ok=True)
         os.replace(tmp, path)
         files[split] = path
-    meta_path = out / schema.METADATA_FILE
     meta = (
         write_metadata(cfg)
         if files or not meta_path.exists()

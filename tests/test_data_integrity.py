@@ -318,6 +318,21 @@ def test_a_run_without_verification_says_so(data_copy, tmp_path, monkeypatch):
     assert tags["dataset_hash"] == schema.load_metadata(data_copy)["dataset_hash"]
 
 
+def test_the_generator_repairs_what_it_is_told_to(tiny_data, data_copy):
+    """A rerun over a changed file says so instead of "nothing to do" (and never writes a
+    metadata.json that blesses it); deleting the file, as the message says, remakes it."""
+    alter(data_copy)
+    with pytest.raises(GenerationError, match="train.h5 was changed after it was made"):
+        generate(tiny_config(data_copy), progress=False)
+    (data_copy / "train.h5").unlink()
+    generate(tiny_config(data_copy), progress=False)
+    assert schema.file_sha256(data_copy / "train.h5") == schema.file_sha256(tiny_data / "train.h5")
+    assert (
+        VideoStateDataModule(root=str(data_copy)).dataset_hash
+        == (schema.load_metadata(tiny_data)["dataset_hash"])
+    )
+
+
 def test_edited_metadata_hash_is_caught(data_copy):
     meta = json.loads((data_copy / schema.METADATA_FILE).read_text())
     meta["dataset_hash"] = "0123456789abcdef"
