@@ -497,3 +497,73 @@ def test_csr_plan_only_where_it_pays(monkeypatch) -> None:
     assert edge_plan(large, 1, torch.float32).sparse
     monkeypatch.setattr(sparse, "csr_products_available", lambda: False)
     assert not edge_plan(large, 1, torch.float32).sparse
+
+
+def _two_looks() -> tuple[torch.Tensor, torch.Tensor]:
+    """One falling blob rendered twice by the generator's renderer: red on grey, green on blue."""
+    import numpy as np
+
+    from data_gen.render import render_video
+
+    t = np.arange(12)[:, None, None]
+    grid = np.stack(np.meshgrid(np.linspace(0.4, 0.6, 6), np.linspace(0.0, 0.2, 6)), -1)
+    pos = grid.reshape(1, -1, 2) + np.array([0.0, 0.5]) - 0.04 * t * np.array([0.0, 1.0])
+    pos = np.clip(pos, 0.05, 0.95)
+    looks = [((1.0, 0.0, 0.0), 120), ((0.0, 1.0, 0.0), 20)]
+    videos = []
+    for colour, grey in looks:
+        bg = np.full((64, 64, 3), grey, np.uint8)
+        bg[..., 2] = 200 if grey == 20 else grey
+        videos.append(render_video(pos, np.array(colour), 1.0, bg, stride=1))
+    return tuple(torch.from_numpy(v)[None] for v in videos)
+
+
+def test_motion_inputs_drop_the_appearance() -> None:
+    """With ``inputs: motion`` a video's P depends on where the material moves, not on its
+    colour or background; the Table 2 encoder on the frames sees the difference."""
+    torch.manual_seed(0)
+    red, green = _two_looks()
+    motion = VideoEncoder(inputs="motion", pool=4, frame_layers=(16,), lstm_input=8, lstm_hidden=8)
+    assert torch.equal(motion(red), motion(green))
+    frames = VideoEncoder(frame_layers=(16,), lstm_input=8, lstm_hidden=8, pixel_offset=0.5)
+    assert not torch.allclose(frames(red), frames(green), atol=1e-4)
+    still = red[:, :1].expand(1, 12, 64, 64, 3)  # nothing moves: a motion map of zeros
+    assert torch.equal(motion._frame_features(still, torch.float32), torch.zeros(12, 1, 16, 16))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"inputs": "differences"},
+        {"inputs": "both", "pool": 2},
+        {"inputs": "motion", "pool": 4},
+        {"inputs": "both", "conv_channels": (4, 8)},
+    ],
+)
+def test_video_encoder_input_options(kwargs: dict) -> None:
+    torch.manual_seed(0)
+    enc = VideoEncoder(frame_layers=(16,), lstm_input=8, lstm_hidden=8, **kwargs)
+    video = torch.randint(0, 256, (2, 5, 64, 64, 3), dtype=torch.uint8)
+    p = enc(video)
+    assert p.shape == (2, 4) and torch.allclose(p, enc(video.float() / 255), atol=1e-5)
+    p.sum().backward()
+    assert all(q.grad is not None and q.grad.abs().sum() > 0 for q in enc.parameters())
+    assert enc.flops(5) > 0
+
+
+def test_video_encoder_frames_fast_path_equals_the_plain_layers() -> None:
+    """The folded first layer (1/255 and the offset in the product) is the plain MLP on x/255 - o."""
+    torch.manual_seed(0)
+    enc = VideoEncoder(frame_layers=(16, 8), lstm_input=8, lstm_hidden=8, pixel_offset=0.5)
+    video = torch.randint(0, 256, (2, 3, 64, 64, 3), dtype=torch.uint8)
+    plain = enc.frame_encoder(enc._flat_features(video, torch.float32))
+    hidden = plain.reshape(2, 3, -1)
+    expected = torch.tanh(enc.head(enc.lstm(enc.projection(hidden))[0][:, -1]))
+    assert torch.allclose(enc(video), expected, atol=1e-5)
+
+
+def test_video_encoder_option_errors() -> None:
+    with pytest.raises(ValueError, match="inputs='optical_flow'"):
+        VideoEncoder(inputs="optical_flow")
+    with pytest.raises(ValueError, match="pool=5 must be a positive divisor"):
+        VideoEncoder(pool=5)

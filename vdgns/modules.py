@@ -56,7 +56,9 @@ class VideoEncoderConfig:
             ``conf/model/vdgns.yaml`` (centred, which keeps Adam from moving all weights of the
             12288-input layer together and the encoder from collapsing to one P); 0, the class
             default, is the authors' [0, 1] and what checkpoints made before the option load with.
-        inputs: ``frames`` (Table 2), ``differences`` (frame differences) or ``both``.
+        inputs: ``frames`` (Table 2), ``differences`` (frame differences), ``both``, or
+            ``motion`` (binary maps of where the frame changed: appearance drops out).
+        motion_threshold: pixel change in [0, 1] that counts as motion.
         pool: average ``pool x pool`` pixel blocks before the frame encoder (1: Table 2).
         conv_channels: 3x3 stride-2 convolutions before the frame MLP (empty: Table 2).
     """
@@ -68,6 +70,7 @@ class VideoEncoderConfig:
     inputs: str = "frames"
     pool: int = 1
     conv_channels: list[int] = field(default_factory=list)
+    motion_threshold: float = 0.02
 
 
 class Simulator(L.LightningModule):

@@ -156,7 +156,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--run-name", default=None)
     for f in fields(VideoEncoderConfig):
         layers = f.name in ("frame_layers", "conv_channels")
-        kind = {"pixel_offset": float, "inputs": str}.get(f.name, _int_list if layers else int)
+        kind = {"pixel_offset": float, "motion_threshold": float, "inputs": str}.get(
+            f.name, _int_list if layers else int
+        )
         p.add_argument(
             f"--video_encoder.{f.name}",
             dest=f"ve_{f.name}",

@@ -7,9 +7,9 @@ a 32-dimensional hidden state, and the LSTM output at the last frame is mapped t
 ``P = tanh(W h + b)`` with 4 values (the size of the baseline's one-hot material class).
 
 Beyond Table 2, three options change what the frame encoder sees (all off by default):
-``pool`` averages p x p pixel blocks first, ``inputs`` feeds the frame differences
-``F^t - F^{t-1}`` (zero wherever a still camera sees no motion, so the background drops out)
-instead of, or beside, the frames, and ``conv_channels`` puts a stack of 3x3 stride-2
+``inputs`` feeds the frame differences ``F^t - F^{t-1}`` (zero wherever a still camera sees no
+motion, so the background drops out) instead of, or beside, the frames, or binary motion maps,
+``pool`` averages p x p pixel blocks, and ``conv_channels`` puts a stack of 3x3 stride-2
 convolutions (ReLU) before the frame MLP.
 """
 
@@ -24,8 +24,9 @@ from vdgns.models.mlp import MLP
 
 __all__ = ["INPUTS", "VideoEncoder"]
 
-#: What the frame encoder is fed: the frames, their differences, or both as channels.
-INPUTS = ("frames", "differences", "both")
+#: What the frame encoder is fed: the frames, their differences, both as channels, or motion
+#: maps (one channel: where the frame changed since the previous one).
+INPUTS = ("frames", "differences", "both", "motion")
 
 
 class VideoEncoder(nn.Module):
@@ -54,7 +55,11 @@ class VideoEncoder(nn.Module):
         pixel_offset: subtracted from the [0, 1] pixel values (0.5 centres them); folded into
             the first layer's bias, so it costs nothing.
         inputs: ``"frames"`` (Table 2), ``"differences"`` (``F^t - F^{t-1}``, zero for the first
-            frame) or ``"both"`` (frames and differences as 2C channels).
+            frame), ``"both"`` (frames and differences as 2C channels) or ``"motion"`` (one
+            channel, 1 where any colour channel changed by more than ``motion_threshold`` since
+            the previous frame: for a still camera the background and the colours drop out and
+            what is left is where the material moves).
+        motion_threshold: change (in [0, 1] pixel units) that counts as motion.
         pool: average ``pool x pool`` pixel blocks before the frame encoder (1: none).
         conv_channels: output channels of 3x3, stride-2 convolutions (ReLU) applied to every
             frame before the frame MLP, e.g. ``(16, 32, 32)``; empty: none (Table 2).
@@ -77,6 +82,7 @@ class VideoEncoder(nn.Module):
         inputs: str = "frames",
         pool: int = 1,
         conv_channels: Sequence[int] = (),
+        motion_threshold: float = 0.02,
     ) -> None:
         super().__init__()
         self.pixel_offset = float(pixel_offset)
@@ -91,8 +97,10 @@ class VideoEncoder(nn.Module):
             )
         self.frame_shape = (int(height), int(width), int(channels))
         self.inputs, self.pool = inputs, int(pool)
+        self.motion_threshold = float(motion_threshold)
         frame_layers = [int(s) for s in frame_layers]
-        c, h, w = channels * (2 if inputs == "both" else 1), height // pool, width // pool
+        c = {"both": 2 * channels, "motion": 1}.get(inputs, channels)
+        h, w = height // pool, width // pool
         convs: list[nn.Module] = []
         self._conv_flops = 0  # per frame
         for out in conv_channels:
@@ -149,7 +157,7 @@ class VideoEncoder(nn.Module):
             hidden = torch.addmm(bias, pixels, first.weight.t(), alpha=scale)
             encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
         else:
-            encoded = self.frame_encoder(self._frame_features(video, dtype).flatten(1))
+            encoded = self.frame_encoder(self._flat_features(video, dtype))
         sequence = self.projection(encoded).reshape(batch, frames, -1)  # (B, F, 32)
         outputs, _ = self.lstm(sequence)  # (B, F, hidden)
         if lengths is None:
@@ -159,23 +167,34 @@ class VideoEncoder(nn.Module):
             last = outputs[torch.arange(batch, device=outputs.device), index - 1]
         return torch.tanh(self.head(last))
 
+    def _flat_features(self, video: Tensor, dtype: torch.dtype) -> Tensor:
+        """``(B * F, D)`` input of the frame MLP; without convolutions flattened channels last,
+        as the Table 2 layer flattens a frame."""
+        x = self._frame_features(video, dtype)
+        return x.flatten(1) if len(self.conv) else x.permute(0, 2, 3, 1).flatten(1)
+
     def _frame_features(self, video: Tensor, dtype: torch.dtype) -> Tensor:
-        """``(B * F, C', H', W')`` input of the frame MLP: pooled frames and/or differences,
-        through the convolutions."""
-        batch, frames, h, w, c = video.shape
+        """``(B * F, C', H', W')`` input of the frame MLP: frames, differences and/or motion
+        maps, pooled, through the convolutions."""
+        if self.inputs == "motion":  # 1 where any channel changed by more than the threshold
+            x, limit = video, self.motion_threshold
+            if video.dtype == torch.uint8:  # integer differences: no float copy of the video
+                x, limit = video.to(torch.int16), self.motion_threshold * 255.0
+            change = (x[:, 1:] - x[:, :-1]).abs().amax(-1) > limit  # (B, F - 1, H, W)
+            moved = torch.cat([torch.zeros_like(change[:, :1]), change], dim=1).to(dtype)
+            x = moved.flatten(0, 1)[:, None]  # (B * F, 1, H, W)
+            return self.conv(nn.functional.avg_pool2d(x, self.pool) if self.pool > 1 else x)
         x = video.to(dtype)
         if video.dtype == torch.uint8:
             x = x / 255.0
-        x = x.reshape(batch * frames, h, w, c).permute(0, 3, 1, 2)  # (B * F, C, H, W)
-        if self.pool > 1:
-            x = nn.functional.avg_pool2d(x, self.pool)
-        x = x.reshape(batch, frames, *x.shape[1:])
         parts = []
         if self.inputs in ("frames", "both"):
             parts.append(x - self.pixel_offset)
         if self.inputs in ("differences", "both"):
             parts.append(torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1))
-        x = torch.cat(parts, dim=2).flatten(0, 1)
+        x = torch.cat(parts, dim=-1).flatten(0, 1).permute(0, 3, 1, 2)  # (B * F, C', H, W)
+        if self.pool > 1:
+            x = nn.functional.avg_pool2d(x, self.pool)
         return self.conv(x)
 
     def _check_video(self, video: Tensor) -> tuple[int, int]:
