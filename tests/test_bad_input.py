@@ -177,3 +177,11 @@ def test_resume_a_run_of_the_other_model(tiny_data, tmp_path, monkeypatch):
         fit.UsageError, match=f"run {run_id} is a baseline run; resume it with --model baseline"
     ):
         fit.main(["--model", "vdgns", *common, "--resume", run_id])
+    # a run resumes only on the data set it started on (its recorded, verified dataset_hash)
+    import mlflow
+
+    mlflow.MlflowClient(uri).set_tag(run_id, "dataset_hash", "0123456789abcdef")
+    with pytest.raises(
+        fit.UsageError, match=f"run {run_id} trained on data set 0123456789abcdef, but .* is "
+    ):
+        fit.main(["--model", "baseline", *common, "--resume", run_id])
