@@ -208,3 +208,56 @@ def test_graphs_use_the_models_statistics(baseline, tiny_data, dm):
     for x, v in seen:
         torch.testing.assert_close(x, (v - mine.vel_mean) / mine.vel_std)
     torch.testing.assert_close(model.vel_std, baseline.vel_std)  # the model kept its own
+
+
+class Damped(ConstantAcceleration):
+    """Stops every particle in one step (a = -v): a pile that stays exactly where it is."""
+
+    def __init__(self, stats: Stats) -> None:
+        super().__init__([0.0, 0.0], stats)
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+
+    def predict_acceleration(self, graph, encoding):
+        return -graph.velocity
+
+    def one_hot(self, material):
+        return torch.nn.functional.one_hot(material, 4).float()
+
+
+class Falling(Damped):
+    """Falls at a constant acceleration whatever its inputs."""
+
+    def predict_acceleration(self, graph, encoding):
+        return torch.tensor([0.0, -1e-4]).expand(len(graph.position), 2)
+
+
+def test_resting_pile_check(baseline, dm):
+    """The check runs on the tiny data with the trained model; its tolerance is the solver's own
+    motion times the factor; a model that holds the pile passes, one that lets it fall fails."""
+    from vdgns import resting
+
+    ds = dm.dataset("test")
+    start, steps = 300, 10
+    res = resting.resting_pile(baseline, dm, "sand", start=start, steps=steps, rest_speed=1e-3)
+    assert res.names and len(res.solver_motion) == len(res.names)
+    solver = []
+    for name in res.names:
+        p = ds.file[name]["position"][start:]
+        solver.append(np.linalg.norm(p - p[0], axis=2).max())
+    np.testing.assert_allclose(res.solver_motion, solver)
+    assert res.tolerance == pytest.approx(resting.TOLERANCE_FACTOR * max(solver))
+    for key in ("walls", "no_walls"):
+        assert res.model_motion[key].shape == (len(res.names),)
+        np.testing.assert_array_equal(res.passed[key], res.model_motion[key] <= res.tolerance)
+    assert set(res.probe) >= {"rest", "pressed", "down_0.001"}
+    assert "| sand |" in resting.to_markdown([res])
+    held = resting.resting_pile(Damped(dm.stats), dm, "sand", start=start, steps=steps,
+                                rest_speed=1e-3)  # fmt: skip
+    assert held.passed["walls"].all() and held.passed["no_walls"].all()
+    assert held.probe["down_0.001"] == pytest.approx(1e-3, abs=1e-4)  # stops it (+ its own v)
+    fell = resting.resting_pile(Falling(dm.stats), dm, "sand", start=start, steps=steps,
+                                rest_speed=1e-3)  # fmt: skip
+    assert not fell.passed["no_walls"].any()
+    assert (fell.height_change["no_walls"] < 0).all()
+    with pytest.raises(ValueError, match="at rest"):
+        resting.resting_pile(baseline, dm, "sand", start=start, rest_speed=0.0)
