@@ -70,6 +70,7 @@ class Evaluation:
     time: np.ndarray | None  # (T,) seconds of the rollout frames, None without a rollout
     rollout: dict[str, dict[str, Any]]  # {material: {"mean", "std", "ci95": (T,), "count", ...}}
     metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
+    walls: bool | None = None  # the rollouts' integrator walls (None: not recorded, older runs)
 
 
 @dataclass
@@ -181,7 +182,11 @@ def load_evaluation(uri: str, run) -> Evaluation:
         }
         for m, s in materials.items()
     }
-    return Evaluation(run_id, model, one_step, time, rollout, dict(run.data.metrics))
+    walls = roll.get("walls")
+    return Evaluation(
+        run_id, model, one_step, time, rollout, dict(run.data.metrics),
+        None if walls is None else bool(walls),
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the comparison
@@ -322,6 +327,10 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
         "dataset_mismatch": str(not cmp.same_dataset).lower(),
         "preset": preset,
         "code_version": _code_version(),
+        "rollout_walls": "/".join(
+            "unknown" if w is None else str(w).lower()
+            for w in (cmp.vdgns.walls, cmp.baseline.walls)
+        ),
     }
     run = client.create_run(exp_id, tags=tags, run_name=f"compare-{preset or 'runs'}")
     run_id = run.info.run_id
@@ -396,6 +405,15 @@ def compare(
             f"{bar}\nWARNING: the runs were trained on DIFFERENT data sets: vdgns run "
             f"{vrun.info.run_id} has dataset_hash {hashes[0]}, baseline run {brun.info.run_id} "
             f"has {hashes[1]}.\nThe numbers below do not compare like with like.\n{bar}",
+            file=sys.stderr,
+        )
+    walls = (cmp.vdgns.walls, cmp.baseline.walls)
+    if walls[0] is not None and walls[1] is not None and walls[0] != walls[1]:
+        print(
+            f"WARNING: the rollouts differ in their integrator walls (vdgns run: walls="
+            f"{walls[0]}, baseline run: walls={walls[1]}): the rollout curves do not compare like "
+            f"with like; re-evaluate one with the other's `walls` "
+            f"(`python -m vdgns.evaluate --run-id ID`)",
             file=sys.stderr,
         )
     if log:
