@@ -197,7 +197,9 @@ def bootstrap_ratio_ci(
     groups in the same order (e.g. the test trajectories evaluated by two models, or at two
     noise levels): one resample draws the same groups for both. NaN with fewer than 2 groups.
     """
-    (sn, cn), (sd, cd) = (tuple(np.asarray(a, dtype=float) for a in x) for x in (numerator, denominator))
+    (sn, cn), (sd, cd) = (
+        tuple(np.asarray(a, dtype=float) for a in x) for x in (numerator, denominator)
+    )
     if not (sn.shape == cn.shape == sd.shape == cd.shape) or sn.ndim != 1:
         raise ValueError(
             f"numerator and denominator need (K,) sums and counts of the same groups, got "

@@ -313,7 +313,9 @@ def plot_linearity(
     if r2_centred is None:
         ax.set_title("Linearity of predictions in the encoding")
     else:
-        ax.set_title("Linearity: pooled R² (paper, above), P-dependent R² (below)", fontsize="medium")
+        ax.set_title(
+            "Linearity: pooled R² (paper, above), P-dependent R² (below)", fontsize="medium"
+        )
     fig.colorbar(im, ax=ax, label="R² [-]")
     return fig
 
