@@ -51,6 +51,10 @@ def check_comparison(uri: str, run_id: str, vdgns: str, baseline: str) -> None:
         expected = v[m]["mean"] / b[m]["mean"]
         assert math.isclose(metrics[f"compare/ratio/{m}"], expected, rel_tol=1e-9), m
         assert math.isclose(metrics[f"compare/vdgns/{m}"], v[m]["mean"], rel_tol=1e-9)
+        if "trajectories" in v[m] and "trajectories" in b[m]:  # evaluated by the callbacks
+            # the ratio's interval: a paired bootstrap over the same test trajectories
+            lo, hi = metrics[f"compare/ratio_ci_low/{m}"], metrics[f"compare/ratio_ci_high/{m}"]
+            assert lo <= expected <= hi, m
     csv_text = Path(client.download_artifacts(run_id, "comparison/table1.csv")).read_text()
     rows = [line.split(",") for line in csv_text.strip().splitlines()]
     assert rows[0][:2] == ["material", "vdgns"] and len(rows) == len(materials) + 1
