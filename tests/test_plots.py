@@ -87,6 +87,14 @@ def test_rollout_band_is_the_bootstrap_interval() -> None:
     assert "ci95" in ax.get_title()
 
 
+def test_plot_friction_sweep_band_is_the_interval() -> None:
+    a = np.array([0.0, 22.5, 45.0])
+    mean = 1e-8 * np.array([2.0, 3.0, 4.0])
+    fig = P.plot_friction_sweep(a, mean, 1e-8 * np.ones(3), interval=(mean - 1e-9, mean + 4e-9))
+    y = fig.axes[0].collections[0].get_paths()[0].vertices[:, 1]
+    assert y.min() == pytest.approx(1.9) and y.max() == pytest.approx(4.4)
+
+
 def test_plot_latent_kde_with_sweep_overlay() -> None:
     pts, labels = _latent()
     fig = P.plot_latent_kde(pts, labels)

@@ -886,6 +886,8 @@ class FrictionSweep(_StateSampled):
     def panel(self, result, trainer) -> dict:
         """The sweep curve, with the water and sand test MSE of :class:`OneStepMSE` if fresh."""
         kwargs: dict[str, Any] = {"angles": result.angles, "mean": result.mean, "std": result.std}
+        if result.ci_low is not None and np.isfinite(result.ci_low).all():
+            kwargs["interval"] = (result.ci_low, result.ci_high)
         one = _sibling(trainer, OneStepMSE)
         if one is not None and one.fresh and one.result is not None:
             table = one.result.table()

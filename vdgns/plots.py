@@ -327,17 +327,22 @@ def plot_friction_sweep(
     ax: Axes | None = None,
     scale: float = 1e-8,
     references: Mapping[str, float] | None = None,
+    interval: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Figure:
     """Bottom-right: one-step MSE (divided by ``scale``) vs friction angle in degrees.
 
-    ``std`` draws a +- band; ``references`` (``{material: MSE}``, e.g. the water and sand test
+    ``interval`` (``(low (A,), high (A,))``, the 95 % interval of the mean over each angle's
+    trajectories) draws the band; without it ``std`` draws a +- band; ``references`` (``{material: MSE}``, e.g. the water and sand test
     MSE) are drawn as dashed horizontal lines in the material colours.
     """
     fig, ax = _axes(ax)
     angles = np.asarray(angles, dtype=float)
     mean = np.asarray(mean, dtype=float) / scale
     ax.plot(angles, mean, marker="o", color="black", label="friction sweep")
-    if std is not None:
+    if interval is not None:
+        lo, hi = (np.asarray(x, dtype=float) / scale for x in interval)
+        ax.fill_between(angles, lo, hi, color="black", alpha=0.12, lw=0)
+    elif std is not None:
         s = np.asarray(std, dtype=float) / scale
         ax.fill_between(angles, mean - s, mean + s, color="black", alpha=0.12, lw=0)
     for m, v in (references or {}).items():
