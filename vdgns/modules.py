@@ -224,11 +224,15 @@ class Simulator(L.LightningModule):
     def on_test_epoch_end(self) -> None:
         self._log_materials("test", self.test_mse)
 
+    def param_groups(self) -> list[dict]:
+        """Adam's parameter groups: all parameters at ``lr``."""
+        return [{"params": list(self.parameters())}]
+
     def configure_optimizers(self):
-        params = list(self.parameters())
-        # fused: one kernel for all parameters (VDGNS's 3.3 M: 9 ms -> 3 ms per step on 2 cores)
-        fused = all(p.device.type in ("cpu", "cuda") for p in params)
-        opt = torch.optim.Adam(params, lr=self.hparams.lr, fused=fused)
+        groups = self.param_groups()
+        # fused: one kernel for all parameters (fewer passes over VDGNS's 3.3 M parameters)
+        fused = all(p.device.type in ("cpu", "cuda") for g in groups for p in g["params"])
+        opt = torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused)
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=self.hparams.lr_decay)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
@@ -238,6 +242,8 @@ class VDGNS(Simulator):
 
     Args:
         video_encoder: video encoder sizes (paper Table 2 by default).
+        encoder_lr: Adam learning rate of the video encoder (``None``: ``lr``, as the paper);
+            decayed by ``lr_decay`` like the rest.
     """
 
     model_name = "vdgns"
@@ -251,6 +257,7 @@ class VDGNS(Simulator):
         loss: str = "normalized",
         lr: float = 1e-4,
         lr_decay: float = 0.95,
+        encoder_lr: float | None = None,
     ) -> None:
         super().__init__(gns, encoding_dim, history, loss, lr, lr_decay)
         ve = (
@@ -260,6 +267,19 @@ class VDGNS(Simulator):
         )
         self.save_hyperparameters(logger=False)
         self.video_encoder = VideoEncoder(encoding_dim=encoding_dim, **asdict(ve))
+
+    def param_groups(self) -> list[dict]:
+        """One group at ``lr``, or with ``encoder_lr`` the video encoder in a group of its own
+        (logged as ``lr-Adam/gns`` and ``lr-Adam/video_encoder``)."""
+        if self.hparams.encoder_lr is None:
+            return super().param_groups()
+        encoder = list(self.video_encoder.parameters())
+        ids = {id(p) for p in encoder}
+        rest = [p for p in self.parameters() if id(p) not in ids]
+        return [
+            {"params": rest, "name": "gns"},
+            {"params": encoder, "lr": self.hparams.encoder_lr, "name": "video_encoder"},
+        ]
 
     def encode_video(self, video: Tensor, lengths: Tensor | None = None) -> Tensor:
         """(B, P) physical encodings of (B, F, 64, 64, 3) uint8 videos."""

@@ -103,16 +103,32 @@ def motion_reference(
     return float(clf.score(motion_features(root, "test", first_frame), test_y))
 
 
-def appearance_config(overrides: dict) -> AppearanceConfig:
-    """``conf/fit/default.yaml``'s ``data.appearance`` with ``overrides`` (None values left out)."""
-    base = yaml.safe_load(FIT_CONF.read_text())["data"].get("appearance", {}) or {}
+def _section(path: Path | None, *keys: str) -> dict:
+    """``keys`` of a YAML config file (``{}`` where absent or no file)."""
+    if path is None:
+        return {}
+    if not Path(path).is_file():
+        raise UsageError(f"--config {path}: no such file")
+    node = yaml.safe_load(Path(path).read_text()) or {}
+    for key in keys:
+        node = (node or {}).get(key) or {}
+    return dict(node)
+
+
+def appearance_config(overrides: dict, config: Path | None = None) -> AppearanceConfig:
+    """``conf/fit/default.yaml``'s ``data.appearance``, then ``config``'s, then ``overrides``
+    (None values left out)."""
+    base = _section(FIT_CONF, "data", "appearance")
+    base.update(_section(config, "data", "appearance"))
     base.update({k: v for k, v in overrides.items() if v is not None})
     return AppearanceConfig(**base)
 
 
-def encoder_config(overrides: dict) -> VideoEncoderConfig:
-    """``conf/model/vdgns.yaml``'s video encoder with ``overrides`` (None values left out)."""
-    base = yaml.safe_load(CONF.read_text())["model"]["video_encoder"]
+def encoder_config(overrides: dict, config: Path | None = None) -> VideoEncoderConfig:
+    """``conf/model/vdgns.yaml``'s video encoder, then ``config``'s, then ``overrides``
+    (None values left out)."""
+    base = _section(CONF, "model", "video_encoder")
+    base.update(_section(config, "model", "video_encoder"))
     base.update({k: v for k, v in overrides.items() if v is not None})
     return VideoEncoderConfig(**base)
 
@@ -134,6 +150,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--data.root", dest="root", default="data/paper", help="data set folder")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="a vdgns.fit config file whose model.video_encoder and data.appearance apply "
+        "(e.g. conf/paper_exact.yaml); options given here override it",
+    )
     p.add_argument(
         "--data.verify",
         dest="verify",
@@ -212,8 +235,12 @@ def main(argv: list[str] | None = None) -> dict:
     verification = schema.verify_files(root, meta, skip=not a.verify)
     train_v, train_y = load_videos(root, "train", a.video_frames)
     test_v, test_y = load_videos(root, "test", a.video_frames)
-    ve = encoder_config({f.name: getattr(a, f"ve_{f.name}") for f in fields(VideoEncoderConfig)})
-    ap = appearance_config({f.name: getattr(a, f"ap_{f.name}") for f in fields(AppearanceConfig)})
+    ve = encoder_config(
+        {f.name: getattr(a, f"ve_{f.name}") for f in fields(VideoEncoderConfig)}, a.config
+    )
+    ap = appearance_config(
+        {f.name: getattr(a, f"ap_{f.name}") for f in fields(AppearanceConfig)}, a.config
+    )
     # the training videos as training re-renders them (None: the stored ones)
     train_ds = StateDataset(
         schema.split_path(root, "train"), video_frames=a.video_frames, appearance=ap

@@ -77,6 +77,11 @@ data:
     velocity_std: 0.002
     wall_std: 0.0
     correct_target: false     # the paper's clean targets; true: corrected for the velocity noise
+  appearance:                 # how training videos look (vdgns/appearance.py)
+    kind: random              # re-rendered at every draw: random colour, opacity, background; `stored`: the paper's
+    mirror: true              # half of the draws mirrored left-right
+    backgrounds: null         # null: the photographs the data set was rendered with; or a folder of your own
+    held_out_backgrounds: 0   # the last n photographs are never drawn: only test videos show them
   val_split: val              # val/* and checkpoint selection on a split of its own, not on test
   val_state_stride: 10
   num_workers: 0

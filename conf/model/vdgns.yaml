@@ -12,7 +12,12 @@ model:
     frame_layers: [256, 192, 192]
     lstm_input: 32
     lstm_hidden: 32
-    pixel_offset: 0.5         # frames enter as pixels / 255 - 0.5: centred, else the encoder collapses (README)
+    pixel_offset: 0.5         # frames enter as pixels / 255 - 0.5: centred, else the encoder collapses
+    inputs: motion            # binary maps of where each frame changed (colour and background drop out); `frames`: Table 2
+    pool: 4                   # 4x4 blocks averaged: 16x16 maps; 1: Table 2's 64x64
+    conv_channels: []         # e.g. [16, 32, 32]: 3x3 stride-2 convolutions before the frame MLP
+    motion_threshold: 0.02    # pixel change (in [0, 1]) that counts as motion
+  encoder_lr: null            # Adam lr of the video encoder; null: model.lr
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
   lr: 1.0e-4
