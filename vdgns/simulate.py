@@ -754,7 +754,10 @@ def main(argv: list[str] | None = None) -> Simulation:
     t = len(sim.positions)
     d = sim.diverged_frame
     status = "stayed finite and in the box" if d < 0 else f"DIVERGED at t = {sim.time[d]:.2f} s"
-    print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}")
+    from vdgns.rollout import WALLS
+
+    walls = "on" if (WALLS if args.walls is None else args.walls) else "off"
+    print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}; integrator walls {walls}")
     if sim.error is not None and len(sim.error):
         print(
             f"error:    Wasserstein-1 to the truth at t = {sim.time[len(sim.error) - 1]:.2f} s: "
