@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import h5py
 import mlflow
 import numpy as np
 import pytest
@@ -79,7 +80,7 @@ def store(tiny_data, tmp_path_factory):
                 "--trainer.enable_progress_bar", "false",
             ]
         )  # fmt: skip
-    return {"uri": uri, "runs": runs, "config": config, "tmp": tmp}
+    return {"uri": uri, "runs": runs, "config": config, "tmp": tmp, "data": tiny_data}
 
 
 def artifacts(client, run_id: str, path: str = "evaluation") -> set[str]:
@@ -164,6 +165,18 @@ def test_fit_logs_every_result(model, store, tmp_path):
         assert {"mean", "std", "ci95", "count", "n_diverged"} <= set(s)
         assert len(s["mean"]) == len(s["std"]) == len(s["ci95"]) == 3
         assert s["count"] + s["n_diverged"] == 1
+    # beside W1: particles outside the box (none: the integrator's walls are on by default)
+    # and the mean height error, per material, in the JSON, the metrics and a table and figure
+    assert roll["walls"] is True
+    assert list(roll["diagnostics"]) == ["outside", "height_error"]
+    for key in ("outside", "height_error"):
+        assert list(roll["diagnostics"][key]) == list(MATERIALS)
+        assert all(len(s["mean"]) == 3 for s in roll["diagnostics"][key].values())
+    for m in MATERIALS:
+        assert metrics[f"eval/rollout_outside_max/{m}"] == 0.0
+        h = roll["diagnostics"]["height_error"][m]["mean"][-1]
+        assert metrics[f"eval/rollout_height_error_final/{m}"] == pytest.approx(h)
+    assert {"evaluation/rollout_table.md", "evaluation/rollout_diagnostics.png"} <= arts
     friction = load_json(client, run_id, "evaluation/friction.json", tmp_path)
     assert friction["angles"] == [0.0, 22.5, 45.0] and ("points_2d" in friction) == video
     table = Path(client.download_artifacts(run_id, "evaluation/table1.md", str(tmp_path)))
@@ -184,7 +197,8 @@ def test_encoding_probe_logs_what_the_encodings_give(store, tmp_path):
         train["encodings"], train["materials"], test["encodings"], test["materials"], k=3
     )
     for name in callbacks.ENCODING_METRICS:
-        assert logged[f"eval/encoding/{name}"] == pytest.approx(expect[name], abs=1e-9), name
+        if "_share_" not in name:  # the variance shares: below
+            assert logged[f"eval/encoding/{name}"] == pytest.approx(expect[name], abs=1e-9), name
     assert logged["eval/encoding/chance"] == 0.25  # tiny test split: 2 videos per material
     for m in MATERIALS:  # each row of the confusion: shares of that material's test videos
         row = [logged[f"eval/encoding/confusion/{m}/{n}"] for n in MATERIALS]
@@ -193,6 +207,11 @@ def test_encoding_probe_logs_what_the_encodings_give(store, tmp_path):
     assert probe["fit_split"] == "train" and probe["eval_split"] == "test"
     assert probe["n_train"] == 12 and probe["n_test"] == 8 and probe["k"] == 3
     assert probe["trajectories"] == test["trajectories"] and probe["true"] == test["materials"]
+    with h5py.File(Path(store["data"]) / "test.h5", "r") as f:
+        backgrounds = [f[n].attrs["background"] for n in test["trajectories"]]
+    share = M.variance_share(test["encodings"], backgrounds)
+    assert logged["eval/encoding/background_share_test"] == pytest.approx(share)
+    assert 0 <= share <= 1 and 0 <= logged["eval/encoding/material_share_train"] <= 1
     assert probe["predicted"] == expect["predicted"]
     assert probe["confusion"] == expect["confusion"].tolist()
     md = Path(client.download_artifacts(run_id, "evaluation/encoding.md", str(tmp_path)))

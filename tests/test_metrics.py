@@ -467,3 +467,17 @@ def test_friction_pc1_correlation() -> None:
     assert abs(noise["rho"]) < 0.4 and noise["p"] > 1e-3
     flat = M.friction_pc1_correlation(np.ones((60, 8)), angles, ref, y)
     assert np.isnan(flat["rho"]) and np.isnan(flat["rho_own"])  # P constant: no ordering
+
+
+def test_variance_share() -> None:
+    rng = np.random.default_rng(6)
+    material = np.repeat(np.arange(4), 20)
+    background = np.tile(np.arange(5), 16)  # crossed with the materials
+    by_background = 3.0 * np.eye(5, 6)[background] + 0.1 * rng.standard_normal((80, 6))
+    assert M.variance_share(by_background, background) > 0.95
+    assert M.variance_share(by_background, material) < 0.1
+    names = [M.MATERIALS[i] for i in material]  # names or indices: the same groups
+    assert M.variance_share(by_background, names) == M.variance_share(by_background, material)
+    assert np.isnan(M.variance_share(np.ones((80, 6)), material))
+    with pytest.raises(ValueError, match="S groups"):
+        M.variance_share(by_background, material[:10])

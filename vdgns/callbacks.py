@@ -24,7 +24,9 @@ Metrics (``step`` is the trainer's global step unless said otherwise):
 * EncodingProbe (VDGNS): ``eval/encoding/linear_acc_test`` (logistic regression on the
   training videos' standardised P, scored on the test videos), ``.../linear_acc_train``,
   ``.../knn_acc_test`` (k-NN, k = 5), ``.../silhouette_test``, ``.../silhouette_train``,
-  ``.../chance`` (share of the most common test material) and
+  ``.../chance`` (share of the most common test material),
+  ``.../material_share_{test,train}`` and ``.../background_share_{test,train}`` (share of P's
+  variance between materials, between background photographs) and
   ``eval/encoding/confusion/<true>/<predicted>`` (share of the true material's test videos the
   linear probe calls ``predicted``; the diagonal is the recall);
 * Linearity (VDGNS): ``eval/linearity_r2_min``, ``eval/linearity_r2_mean`` (off-diagonal);
@@ -92,7 +94,9 @@ paper order, only those present; MSE in raw units, box units per frame^2, not x 
 * ``encoding.json`` (VDGNS): ``{"model", "fit_split": "train", "eval_split": "test",
   "materials": [K], "linear_acc_test", "linear_acc_train", "knn_acc_test", "k",
   "silhouette_test", "silhouette_train", "chance", "confusion": [[K] x K] (counts, row: true),
-  "knn_confusion", "n_train", "n_test", "trajectories": [S'], "true": [S'], "predicted": [S']}``.
+  "knn_confusion", "n_train", "n_test", "material_share_test", "material_share_train",
+  "background_share_test", "background_share_train", "trajectories": [S'], "true": [S'],
+  "predicted": [S']}``.
 """
 
 from __future__ import annotations
@@ -126,6 +130,10 @@ ENCODING_METRICS = (
     "silhouette_test",
     "silhouette_train",
     "chance",
+    "material_share_test",
+    "material_share_train",
+    "background_share_test",
+    "background_share_train",
 )
 
 __all__ = [

@@ -52,6 +52,8 @@ ENCODING_ROWS = {
     "silhouette, test videos": "eval/encoding/silhouette_test",
     "silhouette, training videos": "eval/encoding/silhouette_train",
     "chance (most common test material)": "eval/encoding/chance",
+    "share of P's variance between materials, test videos": "eval/encoding/material_share_test",
+    "share of P's variance between backgrounds, test videos": "eval/encoding/background_share_test",
     "friction sweep: Spearman rho, PC 1 vs angle": "eval/friction_pc1_spearman",
 }
 

@@ -702,17 +702,22 @@ def encoding_probe(
     eval_split: str = "test",
 ) -> EncodingProbeResult:
     """Encode the ``fit_split`` and ``eval_split`` videos, fit a linear probe and a k-NN on the
-    first and score both on the second (:func:`vdgns.metrics.encoding_probe`; VDGNS only)."""
+    first and score both on the second (:func:`vdgns.metrics.encoding_probe`; VDGNS only).
+
+    Also the share of P's variance between materials and between the videos' background
+    photographs (:func:`vdgns.metrics.variance_share`), per split: ``material_share_<split>``,
+    ``background_share_<split>`` in ``probe`` (an encoder that reads the photograph, not the
+    motion, has most of its variance between backgrounds)."""
     _require_video(model, "the encoding probe")
     fit_ds, eval_ds = dm.dataset(fit_split), dm.dataset(eval_split)
+    fit_enc, eval_enc = encode_videos(model, fit_ds), encode_videos(model, eval_ds)
     probe = metrics.encoding_probe(
-        encode_videos(model, fit_ds),
-        fit_ds.material_index,
-        encode_videos(model, eval_ds),
-        eval_ds.material_index,
-        k=k,
-        C=C,
+        fit_enc, fit_ds.material_index, eval_enc, eval_ds.material_index, k=k, C=C
     )
+    for split, ds, enc in ((eval_split, eval_ds, eval_enc), (fit_split, fit_ds, fit_enc)):
+        probe[f"material_share_{split}"] = metrics.variance_share(enc, ds.material_index)
+        backgrounds = [str(ds.file[n].attrs.get("background", "")) for n in ds.names]
+        probe[f"background_share_{split}"] = metrics.variance_share(enc, backgrounds)
     return EncodingProbeResult(
         model=model.model_name,
         fit_split=fit_split,

@@ -79,6 +79,7 @@ __all__ = [
     "summarise_rollouts",
     "table_to_csv",
     "table_to_markdown",
+    "variance_share",
     "wasserstein",
     "wasserstein_curve",
 ]
@@ -765,6 +766,26 @@ def _silhouette_or_nan(encodings: np.ndarray, labels: Sequence) -> float:
         return float("nan")
 
 
+def variance_share(encodings: np.ndarray, groups: np.ndarray | Sequence) -> float:
+    """Share of the total variance of ``encodings (S, P)`` that lies between ``groups (S,)``.
+
+    ``1 - (sum of squares within the groups) / (total sum of squares)`` (eta squared of a
+    one-way analysis of variance, summed over the P dimensions): 1 when P is constant within
+    each group, 0 when the group means coincide. With groups = material it says how much of P
+    is the material; with groups = background photograph, how much is the photograph. NaN
+    when P is constant.
+    """
+    e = np.asarray(encodings, dtype=float)
+    g = np.asarray([str(x) for x in (groups.ravel() if isinstance(groups, np.ndarray) else groups)])
+    if e.ndim != 2 or len(g) != len(e):
+        raise ValueError(f"encodings (S, P) and S groups needed, got {e.shape} and {len(g)}")
+    total = ((e - e.mean(0)) ** 2).sum()
+    if not total > 0:
+        return float("nan")
+    within = sum(((e[g == k] - e[g == k].mean(0)) ** 2).sum() for k in np.unique(g))
+    return float(1.0 - within / total)
+
+
 def encoding_probe(
     train_encodings: np.ndarray,
     train_labels: np.ndarray | Sequence,
@@ -834,6 +855,11 @@ def encoding_probe_to_markdown(probe: Mapping[str, Any]) -> str:
         ("silhouette, training videos", probe["silhouette_train"]),
         ("chance (most common test material)", probe["chance"]),
     ]
+    for split in ("test", "train"):
+        for what in ("material", "background"):
+            key = f"{what}_share_{split}"
+            if key in probe:
+                rows.append((f"share of P's variance between {what}s, {split} videos", probe[key]))
     lines = ["| quantity | value |", "|---|---|"]
     lines += [f"| {name} | {_fmt(v, 3)} |" for name, v in rows]
     materials = list(probe["materials"])
