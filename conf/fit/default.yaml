@@ -41,6 +41,7 @@ trainer:
         n_animations: 4           # one GIF per material
         gif_stride: 5             # real time at 20 fps
         escape: null              # as the paper: average every rollout, however far it drifts
+        walls: true               # the solver's walls in the integrator (docs/results.md, Rollouts)
     - class_path: vdgns.callbacks.NoiseRobustness   # Figure 1 top-left
       init_args:
         levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]

@@ -34,6 +34,7 @@ trainer:
         frame_stride: 10
         n_animations: 2
         gif_stride: 10
+        walls: true
     - class_path: vdgns.callbacks.NoiseRobustness
       init_args:
         levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
