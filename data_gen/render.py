@@ -132,17 +132,13 @@ def composite(
     a = float(opacity)
     blended = background.astype(np.float64) * (1.0 - a) + 255.0 * a * colour
     blended = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
-    # One select over 32-bit pixels (RGB + a zero byte) instead of three bytes each: about 3x
-    # faster than a `where` over the (F, H, W, 3) bytes, the same values.
-    out = np.where(mask, _rgb32(blended), _rgb32(background))
-    return np.ascontiguousarray(out[..., None].view(np.uint8)[..., :3])
-
-
-def _rgb32(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 -> (H, W) uint32 holding each pixel's three bytes and a zero byte."""
-    padded = np.zeros(image.shape[:2] + (4,), dtype=np.uint8)
-    padded[..., :3] = image
-    return padded.view(np.uint32)[..., 0]
+    # The background everywhere, then the blob pixels only (a few percent of a frame): several
+    # times faster than a `where` over every byte, and the same values.
+    out = np.empty(mask.shape + (3,), dtype=np.uint8)
+    out[:] = background
+    blob = np.flatnonzero(mask)
+    out.reshape(-1, 3)[blob] = blended.reshape(-1, 3)[blob % (mask.shape[1] * mask.shape[2])]
+    return out
 
 
 def render_video(

@@ -9,8 +9,9 @@ an opacity and a background drawn anew, and (``mirror``) mirrored left-right hal
 the box and gravity are symmetric, so a mirrored trajectory is as physical as the original.
 The motion, and so the material, is all that stays the same between draws.
 
-The blob masks depend only on the positions, so they are computed once per trajectory (packed
-bits, 40 kB per 80-frame video) and a draw costs only the compositing (about 1 ms per video).
+The blob masks depend only on the positions, so they are computed once per trajectory when the
+data set opens (packed bits, 40 kB per 80-frame video: 2 s and 33 MB for 800 trajectories) and
+a draw costs only the compositing.
 A style is drawn from a seed that the sampler fixes per (seed, epoch, sample), so the videos are
 the same in any number of DataLoader workers and on every DDP rank.
 """
@@ -120,13 +121,17 @@ class Restyler:
         a = group.attrs
         return Style(np.asarray(a["colour"]), float(a["opacity"]), self.names.index(name), False)
 
+    def add_mask(self, k: int, position: np.ndarray) -> None:
+        """Compute and keep the blob masks of trajectory ``k`` from its positions (T, N, 2)."""
+        frames = position[:: self.stride][: self.video_frames]
+        mask = render.particle_mask(frames, self.size, self.radius_px, self.closing)
+        self._masks[k] = np.packbits(mask, axis=None)
+
     def mask(self, k: int, group: h5py.Group) -> np.ndarray:
         """Blob masks (F, H, W) bool of trajectory ``k`` (``group``), computed once."""
-        packed = self._masks.get(k)
-        if packed is None:
-            position = group["position"][:: self.stride][: self.video_frames]
-            mask = render.particle_mask(position, self.size, self.radius_px, self.closing)
-            packed = self._masks[k] = np.packbits(mask, axis=None)
+        if k not in self._masks:
+            self.add_mask(k, group["position"][()])
+        packed = self._masks[k]
         count = int(np.prod(self._mask_shape))
         return np.unpackbits(packed, count=count).reshape(self._mask_shape).view(bool)
 

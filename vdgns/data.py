@@ -94,6 +94,12 @@ class StateDataset(Dataset):
             raise DataError(
                 f"video_frames={video_frames}: the videos of {self.path} have {self.info.n_video_frames} frames"
             )
+        self.restyler: Restyler | None = None
+        if appearance is not None and appearance.kind == "random":
+            try:
+                self.restyler = Restyler(self.info, appearance, self.video_frames)
+            except ValueError as e:
+                raise DataError(str(e)) from None
         self._check_positions()
         # candidate videos of every trajectory: same material (and another trajectory for "other")
         self.candidates: list[np.ndarray] = []
@@ -110,24 +116,22 @@ class StateDataset(Dataset):
             self.candidates.append(same)
         self._file: h5py.File | None = None
         self._file_pid: int | None = None
-        self.restyler: Restyler | None = None
-        if appearance is not None and appearance.kind == "random":
-            try:
-                self.restyler = Restyler(self.info, appearance, self.video_frames)
-            except ValueError as e:
-                raise DataError(str(e)) from None
 
     def _check_positions(self) -> None:
         """Positions that are not a simulation (NaN or inf, every particle at the origin, no
         motion at all: :func:`vdgns.schema.check_positions`) would poison training silently:
-        refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums."""
+        refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums,
+        and gives the re-rendering its blob masks (made here once, shared by forked workers)."""
         with h5py.File(self.path, "r") as f:
-            for name in self.names:
-                problem = schema.check_positions(schema.read(f[name]["position"]))
+            for k, name in enumerate(self.names):
+                position = schema.read(f[name]["position"])
+                problem = schema.check_positions(position)
                 if problem:
                     raise DataError(
                         f"{self.path}: trajectory {name} {problem}; {schema.REGENERATE}"
                     )
+                if self.restyler is not None:
+                    self.restyler.add_mask(k, position)
 
     def __len__(self) -> int:
         return self.n_traj * len(self.frames)
