@@ -580,5 +580,4 @@ def plot_rollout_diagnostics(
     axes[2].axhline(0.0, color="0.5", lw=0.8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
     return fig
