@@ -228,7 +228,7 @@ class Falling(Damped):
     """Falls at a constant acceleration whatever its inputs."""
 
     def predict_acceleration(self, graph, encoding):
-        return torch.tensor([0.0, -1e-4]).expand(len(graph.position), 2)
+        return torch.tensor([0.0, -5e-3]).expand(len(graph.position), 2)
 
 
 def test_resting_pile_check(baseline, dm):
