@@ -136,7 +136,9 @@ def resting_pile(
     ds = dm.dataset("test")
     trajs = at_rest(ds, material, start, rest_speed)[:max_trajectories]
     if not trajs:
-        raise ValueError(
+        from vdgns.errors import UsageError
+
+        raise UsageError(
             f"no {material} test trajectory of {ds.path} is at rest at frame {start} (every "
             f"particle slower than {rest_speed:g} per frame): start later or raise rest_speed"
         )
