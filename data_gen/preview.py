@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 
 from vdgns.schema import SchemaError, Trajectory, read_trajectory, validate
 
-#: Seconds between simulation frames (REFERENCE section 1).
+#: Seconds between simulation frames.
 FRAME_DT = 0.01
 #: Scatter colour per material (the video colour may be too pale to see on white).
 MATERIAL_COLOURS = {

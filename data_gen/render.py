@@ -1,4 +1,4 @@
-"""Render particle trajectories as the paper's 64x64 RGB videos (REFERENCE section 2).
+"""Render particle trajectories as the paper's 64x64 RGB videos (paper, Task & Datasets).
 
 Each particle is a filled disc of about 2 px radius on a black canvas; a ``closing x closing``
 morphological closing merges the discs into one blob; the blob gets one RGB colour and one

@@ -340,9 +340,7 @@ class VideoStateDataModule(L.LightningDataModule):
             else AppearanceConfig(**appearance)
         )
         if self.appearance.kind not in KINDS:
-            raise DataError(
-                f"data.appearance.kind={self.appearance.kind!r}: choose one of {KINDS}"
-            )
+            raise DataError(f"data.appearance.kind={self.appearance.kind!r}: choose one of {KINDS}")
         self.metadata = schema.load_metadata(self.root)
         #: the files' verified identity; ``dataset_hash`` is what runs record
         self.verification = schema.verify_files(self.root, self.metadata, skip=not verify)

@@ -4,7 +4,7 @@ No Lightning trainer and no MLflow here: a model (a :class:`vdgns.modules.Simula
 the baseline) and a :class:`vdgns.data.VideoStateDataModule` in, numpy results out. Every
 function runs under ``torch.no_grad()`` in eval mode on the model's device and batches many
 states into one graph (at most ``max_nodes`` particles per forward pass); the numbers are then
-reduced by :mod:`vdgns.metrics` (REFERENCE section 6):
+reduced by :mod:`vdgns.metrics`:
 
 * :func:`one_step` - one-step acceleration MSE of every (strided) state -> Table 1;
 * :func:`rollouts` - 1 s -> 4 s rollouts of the test trajectories, Wasserstein-1 per frame;
@@ -25,7 +25,7 @@ it per state). The baseline has no video: its P is the one-hot class of the stat
 the whole sweep); the latent-space studies do not apply to it.
 
 MSEs are in raw units (box units per frame^2), the plain mean over the particles and the two
-dimensions of a state, i.e. without the authors' 4x error (REFERENCE section 6).
+dimensions of a state, i.e. without the authors' 4x error.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Feature construction: velocities, wall distances, edges, normalisation and training noise.
 
 One implementation used by training, evaluation and rollouts alike, so a rollout sees exactly the
-features the model was trained on (REFERENCE.md section 3; DeepMind's learning_to_simulate).
+features the model was trained on (DeepMind's learning_to_simulate).
 
 Shapes: a batch of S states with N particles in all. ``window`` (N, C + 1, 2) holds the positions
 x_{t-C} .. x_t (oldest first) of every particle, ``batch`` (N,) the state each particle belongs to.

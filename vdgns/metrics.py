@@ -1,6 +1,6 @@
 """The paper's metrics as plain numpy functions: arrays in, numbers (or small dicts) out.
 
-One function per quantity of the paper's Table 1 and Figure 1 (see ``docs`` / REFERENCE section 6):
+One function per quantity of the paper's Table 1 and Figure 1 (see ``docs/evaluation.md``):
 
 * :func:`one_step_mse`, :func:`one_step_mse_table`, :func:`compare_tables` - Table 1;
 * :func:`wasserstein`, :func:`wasserstein_curve`, :func:`summarise_rollouts` - rollout error;

@@ -1,7 +1,7 @@
 """Fixed-radius neighbour search: the edges of the particle graph.
 
 The GNS connects every pair of particles of the same graph closer than the connectivity radius
-``R`` (REFERENCE section 3: ``R = 0.12``, 12 % of the box width, self-loops included). PyG's own
+``R`` (the paper: ``R = 0.12``, 12 % of the box width, self-loops included). PyG's own
 :func:`torch_geometric.nn.radius_graph` needs ``torch-cluster``; this module needs only torch and
 scipy and offers three interchangeable back ends that return *identical* edge sets in an
 identical order:

@@ -1,4 +1,4 @@
-# The paper's data sets (Task & Datasets; REFERENCE.md sections 1-2).
+# The paper's data sets (paper, Task & Datasets; the solver and renderer settings of the authors' taichi_elements runs).
 # `make data` writes them under data/paper; any value can be overridden: `python -m data_gen --preset paper seed=1`.
 name: paper
 out: data/paper

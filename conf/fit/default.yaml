@@ -1,4 +1,4 @@
-# `python -m vdgns.fit`: the paper's training set-up (REFERENCE.md section 5). Every value can be
+# `python -m vdgns.fit`: the paper's training set-up (Task & Datasets; Adam, lr 1e-4 x 0.95 per epoch, 50 epochs, as the authors trained). Every value can be
 # overridden on the command line (`--trainer.max_epochs 5`, `--data.batch_size 16`, ...).
 seed_everything: 0
 trainer:

@@ -2,7 +2,7 @@
 
 Battaglia et al. 2018 ("Relational inductive biases, deep learning, and graph networks"),
 Sanchez-Gonzalez et al. 2020 ("Learning to Simulate Complex Physics with Graph Networks"), with
-the sizes of the VDGNS paper, Appendix B, Table 2 (REFERENCE section 4). The network maps the
+the sizes of the VDGNS paper, Appendix B, Table 2. The network maps the
 (normalised) node and edge features of one state to per-particle (normalised) accelerations;
 :func:`semi_implicit_euler` turns the de-normalised acceleration into the next state.
 """
@@ -201,7 +201,7 @@ class GNS(nn.Module):
     paper Table 2: node encoder MLP(14; 48; 48), edge encoder MLP(3; 48; 48), M = 3 blocks with
     edge MLP(144; 48; 48) and node MLP(96; 48; 48), decoder MLP(48; 48; 2), one hidden layer,
     tanh, linear outputs. The table counts 10 node inputs (3 past 2-D velocities + P = 4); the
-    authors also fed the 4 wall distances, hence ``node_in = 14`` (REFERENCE section 3).
+    authors also fed the 4 wall distances, hence ``node_in = 14``.
 
     Residual connections (``residual``):
 
@@ -372,7 +372,7 @@ class GNS(nn.Module):
 def semi_implicit_euler(
     position: Tensor, velocity: Tensor, acceleration: Tensor
 ) -> tuple[Tensor, Tensor]:
-    r"""One semi-implicit Euler step with :math:`\Delta t = 1` frame (REFERENCE section 3).
+    r"""One semi-implicit Euler step with :math:`\Delta t = 1` frame.
 
     .. math::
         v_{t+1} = v_t + a_t, \qquad x_{t+1} = x_t + v_{t+1}

@@ -1,6 +1,6 @@
 """The video encoder: a short video of a material -> its physical encoding ``P``.
 
-Paper section 2 and Appendix B, Table 2 (REFERENCE section 4): every frame is flattened
+Paper section 2 and Appendix B, Table 2: every frame is flattened
 (64 * 64 * 3 = 12288 values) and encoded by MLP(12288; 256; 192; 192) with tanh after every
 layer, linearly mapped to the LSTM input (32), the sequence runs through a single-layer LSTM with
 a 32-dimensional hidden state, and the LSTM output at the last frame is mapped to
