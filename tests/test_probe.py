@@ -15,7 +15,7 @@ from vdgns.errors import UsageError
 def test_probe_learns_the_training_videos_and_logs_a_run(tiny_data, tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     args = ["--data.root", str(tiny_data), "--tracking-uri", uri, "--steps", "100"]
-    args += ["--eval-every", "50", "--lr", "1e-3", "--video_encoder.frame_layers", "64,32"]
+    args += ["--eval-every", "50", "--lr", "3e-3", "--video_encoder.frame_layers", "64,32"]
     result = probe.main(args)
     first, last = result["history"][0], result["history"][-1]
     assert [h["step"] for h in result["history"]] == [0, 50, 100]

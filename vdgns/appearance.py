@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from data_gen import render
+from vdgns import schema
 from vdgns.schema import SplitInfo
 
 KINDS = ("stored", "random")
@@ -130,7 +131,7 @@ class Restyler:
     def mask(self, k: int, group: h5py.Group) -> np.ndarray:
         """Blob masks (F, H, W) bool of trajectory ``k`` (``group``), computed once."""
         if k not in self._masks:
-            self.add_mask(k, group["position"][()])
+            self.add_mask(k, schema.read(group["position"]))
         packed = self._masks[k]
         count = int(np.prod(self._mask_shape))
         return np.unpackbits(packed, count=count).reshape(self._mask_shape).view(bool)

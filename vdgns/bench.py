@@ -152,6 +152,33 @@ def real_batches(dm, n: int) -> tuple[list[dict], dict]:
     return raws, info
 
 
+def bench_appearance(root: Path, batches: int) -> dict:
+    """A training batch loaded with the stored videos and with re-rendered ones
+    (``data.appearance.kind: random``), interleaved batch for batch, in the main process."""
+    from vdgns.data import VideoStateDataModule
+
+    its = {
+        kind: iter(
+            VideoStateDataModule(root=str(root), appearance={"kind": kind}).train_dataloader()
+        )
+        for kind in ("stored", "random")
+    }
+    times: dict[str, list[float]] = {kind: [] for kind in its}
+    for it in its.values():
+        next(it)  # opens the file (and makes the blob masks)
+    for _ in range(batches):
+        for kind, it in its.items():
+            t0 = time.perf_counter()
+            next(it)
+            times[kind].append(time.perf_counter() - t0)
+    ms = {kind: 1e3 * float(np.median(v)) for kind, v in times.items()}
+    return {
+        "stored_ms_per_batch": ms["stored"],
+        "random_ms_per_batch": ms["random"],
+        "extra_ms_per_batch": ms["random"] - ms["stored"],
+    }
+
+
 # --------------------------------------------------------------------------- (a) graphs
 
 
@@ -657,6 +684,23 @@ def _ms(x: float) -> str:
     return f"{1e3 * x:8.1f} ms"
 
 
+def _appearance_lines(res: dict) -> list[str]:
+    a = res.get("appearance")
+    if a is None:
+        return []
+    t = res["training"]
+    share = {
+        k: 100 * a["extra_ms_per_batch"] / (1e3 * t[k]["compute_step_s"])
+        for k in t
+        if k in ("vdgns", "baseline")
+    }
+    return [
+        f"re-rendered training videos (data.appearance.kind random): {a['random_ms_per_batch']:.1f} ms "
+        f"per batch against {a['stored_ms_per_batch']:.1f} ms stored, {a['extra_ms_per_batch']:+.1f} ms: "
+        + ", ".join(f"{v:.0f} % of a {k} compute step" for k, v in share.items())
+    ]
+
+
 def format_report(res: dict) -> str:
     """The tables printed at the end."""
     m, g, t, r, d = res["machine"], res["graphs"], res["training"], res["rollout"], res["data"]
@@ -673,6 +717,7 @@ def format_report(res: dict) -> str:
         f"data loading (DataLoader, num_workers=0): {d['loader_ms_per_batch']:.1f} ms per batch of "
         f"{t['batch_size']} (HDF5 window {d['hdf5_window_ms_per_state']:.2f} ms + video "
         f"{d['hdf5_video_ms_per_state']:.2f} ms per state, {d['video_mb_per_batch']:.1f} MB video)",
+        *_appearance_lines(res),
         "",
         f"(a) graph construction, batches of {t['batch_size']} states "
         f"({g['particles_per_state']:.0f} particles, {g['edges_per_state']:.0f} edges per state)",
@@ -879,6 +924,9 @@ def run(args: argparse.Namespace) -> dict:
     with CpuShare() as share:
         training = bench_training(dm, raws, shapes, args)
     cpu["training"] = share.as_dict()
+    with CpuShare() as share:
+        appearance = bench_appearance(root, 10 if args.quick else 40)
+    cpu["re-rendering"] = share.as_dict()
     print("(c) rollouts ...", flush=True)
     with CpuShare() as share:
         torch.manual_seed(0)
@@ -902,6 +950,7 @@ def run(args: argparse.Namespace) -> dict:
         "loadavg_after": load_average(),
         "cpu_by_section": cpu,
         "data": data,
+        "appearance": appearance,
         "graphs": graphs,
         "rates": rates,
         "training": training,
