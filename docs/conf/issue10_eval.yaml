@@ -1,5 +1,5 @@
 # The evaluation of docs/results.md, "VDGNS, trained only through the GNS loss":
-#   python -m vdgns.evaluate --run-id ID --config docs/conf/issue10_eval.yaml
+#   python -m vdgns.evaluate --run-id ID --config docs/conf/issue10_eval.yaml --limit-test-batches 1
 trainer:
   callbacks:
     - class_path: vdgns.callbacks.OneStepMSE
