@@ -55,3 +55,23 @@ def test_motion_reference_separates_materials_from_their_trajectories(tiny_data)
     _, train_y = probe.load_videos(tiny_data, "train", frames=1)
     _, test_y = probe.load_videos(tiny_data, "test", frames=1)
     assert probe.motion_reference(tiny_data, train_y, test_y) >= 0.5
+
+
+def test_probe_reads_the_paper_exact_config():
+    """``--config conf/paper_exact.yaml``: Table 2's encoder on [0, 1] frames and the stored
+    videos; options given on the command line still win; the defaults are the motion maps."""
+    exact = probe.CONF.parents[1] / "paper_exact.yaml"  # conf/paper_exact.yaml
+    ve = probe.encoder_config({}, exact)
+    assert (ve.inputs, ve.pool, ve.pixel_offset, ve.frame_layers) == (
+        "frames",
+        1,
+        0.0,
+        [256, 192, 192],
+    )
+    assert probe.appearance_config({}, exact).kind == "stored"
+    assert probe.encoder_config({"pool": 2}, exact).pool == 2
+    default = probe.encoder_config({})
+    assert (default.inputs, default.pool) == ("motion", 4)
+    assert probe.appearance_config({}).kind == "random"
+    with pytest.raises(UsageError, match="no such file"):
+        probe.encoder_config({}, exact.with_name("missing.yaml"))

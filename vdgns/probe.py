@@ -115,22 +115,23 @@ def _section(path: Path | None, *keys: str) -> dict:
     return dict(node)
 
 
-def appearance_config(overrides: dict, config: Path | None = None) -> AppearanceConfig:
-    """``conf/fit/default.yaml``'s ``data.appearance``, then ``config``'s, then ``overrides``
-    (None values left out)."""
-    base = _section(FIT_CONF, "data", "appearance")
-    base.update(_section(config, "data", "appearance"))
+def _layered(cls, default: Path, keys: tuple[str, ...], overrides: dict, config: Path | None):
+    """``cls`` from ``default``'s section ``keys``, then ``config``'s, then ``overrides`` (None
+    values left out)."""
+    base = _section(default, *keys)
+    base.update(_section(config, *keys))
     base.update({k: v for k, v in overrides.items() if v is not None})
-    return AppearanceConfig(**base)
+    return cls(**base)
+
+
+def appearance_config(overrides: dict, config: Path | None = None) -> AppearanceConfig:
+    """``conf/fit/default.yaml``'s ``data.appearance``, then ``config``'s, then ``overrides``."""
+    return _layered(AppearanceConfig, FIT_CONF, ("data", "appearance"), overrides, config)
 
 
 def encoder_config(overrides: dict, config: Path | None = None) -> VideoEncoderConfig:
-    """``conf/model/vdgns.yaml``'s video encoder, then ``config``'s, then ``overrides``
-    (None values left out)."""
-    base = _section(CONF, "model", "video_encoder")
-    base.update(_section(config, "model", "video_encoder"))
-    base.update({k: v for k, v in overrides.items() if v is not None})
-    return VideoEncoderConfig(**base)
+    """``conf/model/vdgns.yaml``'s video encoder, then ``config``'s, then ``overrides``."""
+    return _layered(VideoEncoderConfig, CONF, ("model", "video_encoder"), overrides, config)
 
 
 def _int_list(text: str) -> list[int]:
