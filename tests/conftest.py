@@ -139,3 +139,22 @@ def make_tiny_runs(tiny_data: Path, tmp_path_factory) -> dict:
 def tiny_runs(tiny_data, tmp_path_factory) -> dict:
     """Real tiny ``vdgns.fit`` runs in one MLflow store, see :func:`make_tiny_runs`."""
     return make_tiny_runs(tiny_data, tmp_path_factory)
+
+
+def trained_briefly(cls, dm, steps: int = 8):
+    """A ``cls`` (VDGNS or Baseline) trained ``steps`` steps on ``dm`` by a real Trainer, no
+    logger, no checkpoints, seeded."""
+    import lightning as L
+
+    L.seed_everything(0)
+    model = cls(lr=1e-3)
+    trainer = L.Trainer(
+        max_steps=steps,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+    )
+    trainer.fit(model, datamodule=dm)
+    return model

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import copy
 
-import lightning as L
 import numpy as np
 import pytest
 import torch
 
+from tests.conftest import trained_briefly
 from vdgns import evaluation, metrics
 from vdgns.data import VideoStateDataModule, collate
 from vdgns.features import build_graph
@@ -27,21 +27,7 @@ def dm(tiny_data) -> VideoStateDataModule:
 @pytest.fixture(scope="module")
 def models(dm) -> dict:
     """A VDGNS and a baseline trained for a few steps (real Trainer, no logger)."""
-    out = {}
-    for cls in (VDGNS, Baseline):
-        L.seed_everything(0)
-        model = cls(lr=1e-3)
-        trainer = L.Trainer(
-            max_steps=8,
-            logger=False,
-            enable_checkpointing=False,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-            limit_val_batches=0,
-        )
-        trainer.fit(model, datamodule=dm)
-        out[cls.model_name] = model
-    return out
+    return {cls.model_name: trained_briefly(cls, dm) for cls in (VDGNS, Baseline)}
 
 
 @pytest.mark.parametrize("name", ["vdgns", "baseline"])

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import trained_briefly
 from vdgns import evaluation, metrics
 from vdgns.data import VideoStateDataModule
 from vdgns.features import NoiseConfig, Stats, velocities
@@ -29,18 +30,7 @@ def dm(tiny_data) -> VideoStateDataModule:
 @pytest.fixture(scope="module")
 def baseline(dm) -> Baseline:
     """A baseline trained for a few steps (real Trainer, no logger)."""
-    L.seed_everything(0)
-    model = Baseline(lr=1e-3)
-    trainer = L.Trainer(
-        max_steps=8,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        limit_val_batches=0,
-    )
-    trainer.fit(model, datamodule=dm)
-    return model.eval()
+    return trained_briefly(Baseline, dm).eval()
 
 
 class ConstantAcceleration(torch.nn.Module):
