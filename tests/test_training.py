@@ -393,3 +393,59 @@ def test_training_lowers_the_loss(tiny_data, tmp_path):
     trainer.fit(model, datamodule=dm)
     first, last = np.mean(losses[:30]), np.mean(losses[-30:])
     assert last < 0.7 * first, f"loss {first:.3f} -> {last:.3f}"  # measured 1.55 -> 0.84
+
+
+def test_material_balance_weights_each_material_by_its_scale(tiny_data, tmp_path):
+    """``model.material_balance: 1``: every material's squared error is divided by its own mean
+    squared target (weights averaging 1 over the training states); the weights are computed
+    from the training split at the first fit, saved in the checkpoint, and kept on reload."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    dm.setup("fit")
+    scale, count = dm.material_target_scale()
+    # the same moments computed the plain way, from the states the data module trains on
+    ds = dm.dataset("train")
+    z2 = [[] for _ in range(4)]
+    for i in range(len(ds)):
+        k, t = ds.state(i)
+        w = ds.read_window(k, t).astype(np.float64)
+        acc = w[-1] - 2 * w[-2] + w[-3]
+        z = (acc - dm.stats.acc_mean.double().numpy()) / dm.stats.acc_std.double().numpy()
+        z2[ds.material_index[k]].append(np.square(z))
+    plain = [np.concatenate(v).mean() for v in z2]
+    np.testing.assert_allclose(scale.numpy(), plain, rtol=1e-9)
+    assert count.tolist() == (np.bincount(ds.material_index, minlength=4) * len(ds.frames)).tolist()
+
+    model = Baseline(lr=1e-3, material_balance=1.0)
+    trainer = L.Trainer(
+        max_steps=2,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        enable_model_summary=False,
+    )
+    trainer.fit(model, datamodule=dm)
+    w = model.material_weight.double()
+    np.testing.assert_allclose((w * count).sum() / count.sum(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose((w * scale).numpy(), (w * scale)[0].item(), rtol=1e-5)
+    assert w.max() / w.min() > 3  # the materials' scales differ, so must their weights
+
+    # the loss is the weighted mean of the squared z-scored errors
+    batch = dm.make_batch(
+        collate([ds[i * ds.n_traj + 1] for i in range(0, len(ds), 97)]), stats=model.stats
+    )
+    loss, _ = model.model_step(batch)
+    with torch.no_grad():
+        pred = model.predict_normalized(batch.graph, model.physical_encoding(batch))
+        sq = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2)
+        manual = (sq * model.material_weight[batch.material[batch.graph.batch]][:, None]).mean()
+    assert abs(loss.item() - manual.item()) < 1e-6 * manual.item()
+
+    path = tmp_path / "balanced.ckpt"
+    trainer.save_checkpoint(path)
+    again = Baseline.load_from_checkpoint(path, weights_only=False)
+    assert torch.equal(again.material_weight, model.material_weight)
+    assert "material_weight" not in Baseline().state_dict()  # the pooled loss keeps its keys
+    with pytest.raises(ValueError, match="material_balance"):
+        Baseline(material_balance=-1.0)

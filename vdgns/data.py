@@ -121,10 +121,20 @@ class StateDataset(Dataset):
         """Positions that are not a simulation (NaN or inf, every particle at the origin, no
         motion at all: :func:`vdgns.schema.check_positions`) would poison training silently:
         refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums,
-        and gives the re-rendering its blob masks (made here once, shared by forked workers)."""
+        and gives the re-rendering its blob masks (made here once, shared by forked workers),
+        and the moments of the target accelerations per material (:attr:`target_moments`)."""
+        #: per material: number of target values (states x particles), their sum and sum of
+        #: squares per coordinate (float64), over this split's states
+        self.target_moments = np.zeros((len(schema.MATERIALS), 5))
+        t = self.frames
         with h5py.File(self.path, "r") as f:
             for k, name in enumerate(self.names):
                 position = schema.read(f[name]["position"])
+                acc = position[t + 1].astype(np.float64) - 2 * position[t] + position[t - 1]
+                row = self.target_moments[self.material_index[k]]
+                row[0] += acc.shape[0] * acc.shape[1]
+                row[1:3] += acc.sum((0, 1))
+                row[3:5] += np.square(acc).sum((0, 1))
                 problem = schema.check_positions(position)
                 if problem:
                     raise DataError(
@@ -414,6 +424,19 @@ class VideoStateDataModule(L.LightningDataModule):
 
     def test_dataloader(self) -> DataLoader:
         return self._loader(self.dataset("test"), train=False)
+
+    def material_target_scale(self) -> tuple[Tensor, Tensor]:
+        """Per material: the mean squared z-scored target acceleration over the training states
+        (z-scored with this data set's statistics), and the number of training states."""
+        ds = self.dataset("train")
+        mom = ds.target_moments
+        mean = self.stats.acc_mean.double().numpy()
+        std = self.stats.acc_std.double().numpy()
+        n = np.maximum(mom[:, :1], 1.0)
+        # E[((a - m) / s)^2] = (E[a^2] - 2 m E[a] + m^2) / s^2, per coordinate, then averaged
+        z2 = (mom[:, 3:5] / n - 2 * mean * mom[:, 1:3] / n + mean**2) / std**2
+        counts = np.bincount(ds.material_index, minlength=len(schema.MATERIALS)) * len(ds.frames)
+        return torch.from_numpy(z2.mean(1)), torch.from_numpy(counts)
 
     # ------------------------------------------------------------------ graphs on the device
     def stats_on(self, device: torch.device) -> Stats:

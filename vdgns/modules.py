@@ -73,6 +73,20 @@ class VideoEncoderConfig:
     motion_threshold: float = 0.02
 
 
+def material_weights(scale: Tensor, count: Tensor, balance: float) -> Tensor:
+    """Loss weight per material, ``scale^-balance`` normalised to average 1 over ``count``
+    states; a material without training states gets weight 1 (it never enters the loss)."""
+    scale, count = (
+        torch.as_tensor(scale, dtype=torch.float64),
+        torch.as_tensor(count, dtype=torch.float64),
+    )
+    present = (count > 0) & (scale > 0)
+    w = torch.ones_like(scale)
+    w[present] = scale[present].pow(-balance)
+    w[present] /= (w[present] * count[present]).sum() / count[present].sum()
+    return w.float()
+
+
 class Simulator(L.LightningModule):
     """What VDGNS and the baseline share: the GNS, the loss, the metrics, the optimiser.
 
@@ -84,6 +98,12 @@ class Simulator(L.LightningModule):
             accelerations (the authors'). Metrics are always in raw units.
         lr: Adam learning rate (1e-4).
         lr_decay: multiplied into the learning rate every epoch (0.95).
+        material_balance: b in the weight ``w_m = s_m^-b`` of every particle's squared error,
+            where ``s_m`` is the mean squared (z-scored) target acceleration of material m over
+            the training states and the weights average 1 over them. 0: the paper's pooled MSE,
+            which after the first second is mostly elastic's (sand and snow are nearly at
+            rest); 1: each material's error relative to its own scale counts the same. The
+            weights are computed from the training set at the first fit and saved with the model.
     """
 
     model_name = "simulator"
@@ -96,10 +116,16 @@ class Simulator(L.LightningModule):
         loss: str = "normalized",
         lr: float = 1e-4,
         lr_decay: float = 0.95,
+        material_balance: float = 0.0,
     ) -> None:
         super().__init__()
         if loss not in LOSSES:
             raise ValueError(f"model.loss={loss!r}: choose one of {LOSSES}")
+        if not 0.0 <= material_balance <= 2.0:
+            raise ValueError(
+                f"model.material_balance={material_balance}: choose a value in [0, 2] "
+                f"(0: the paper's pooled loss, 1: every material's relative error the same)"
+            )
         gns = gns if isinstance(gns, GNSConfig) else GNSConfig(**gns)
         self.save_hyperparameters(logger=False)
         self.gns = GNS(
@@ -121,6 +147,8 @@ class Simulator(L.LightningModule):
         self.register_buffer("bounds", torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
         self.register_buffer("radius", torch.tensor(0.12))
         self.register_buffer("stats_ready", torch.tensor(False))
+        if material_balance:  # only then, so checkpoints of the pooled loss keep their keys
+            self.register_buffer("material_weight", torch.ones(len(MATERIALS)))
         self.val_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
         self.test_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
 
@@ -148,6 +176,10 @@ class Simulator(L.LightningModule):
     def setup(self, stage: str) -> None:
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is not None and not bool(self.stats_ready):
+            if self.hparams.material_balance:
+                self.material_weight.copy_(
+                    material_weights(*dm.material_target_scale(), self.hparams.material_balance)
+                )
             self.set_stats(dm.stats)
         if dm is not None and dm.hparams.history != self.hparams.history:
             raise ValueError(
@@ -175,9 +207,12 @@ class Simulator(L.LightningModule):
         pred = self.predict_normalized(batch.graph, encoding)
         target = batch.graph.target
         if self.hparams.loss == "normalized":
-            loss = F.mse_loss(pred, stats.normalise_acc(target))
+            sq = (pred - stats.normalise_acc(target)).pow(2)
         else:
-            loss = F.mse_loss(stats.denormalise_acc(pred), target)
+            sq = (stats.denormalise_acc(pred) - target).pow(2)
+        if self.hparams.material_balance:
+            sq = sq * self.material_weight[batch.material[batch.graph.batch]].unsqueeze(1)
+        loss = sq.mean()
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
         per_state = torch.zeros(batch.num_states, device=err.device).index_add_(
             0, batch.graph.batch, err
@@ -258,8 +293,9 @@ class VDGNS(Simulator):
         lr: float = 1e-4,
         lr_decay: float = 0.95,
         encoder_lr: float | None = None,
+        material_balance: float = 0.0,
     ) -> None:
-        super().__init__(gns, encoding_dim, history, loss, lr, lr_decay)
+        super().__init__(gns, encoding_dim, history, loss, lr, lr_decay, material_balance)
         ve = (
             video_encoder
             if isinstance(video_encoder, VideoEncoderConfig)
@@ -301,8 +337,9 @@ class Baseline(Simulator):
         loss: str = "normalized",
         lr: float = 1e-4,
         lr_decay: float = 0.95,
+        material_balance: float = 0.0,
     ) -> None:
-        super().__init__(gns, len(MATERIALS), history, loss, lr, lr_decay)
+        super().__init__(gns, len(MATERIALS), history, loss, lr, lr_decay, material_balance)
         self.save_hyperparameters(logger=False)
 
     def one_hot(self, material: Tensor) -> Tensor:

@@ -9,5 +9,6 @@ model:
     layer_norm: false
     residual: processor
   loss: normalized
+  material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
   lr: 1.0e-4
   lr_decay: 0.95

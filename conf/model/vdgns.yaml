@@ -20,5 +20,6 @@ model:
   encoder_lr: null            # Adam lr of the video encoder; null: model.lr
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
+  material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
   lr: 1.0e-4
   lr_decay: 0.95
