@@ -107,6 +107,8 @@ class Simulator(L.LightningModule):
     """
 
     model_name = "simulator"
+    #: Whether P is inferred from a video (``encode_video``) rather than given by the class.
+    takes_video = False
 
     def __init__(
         self,
@@ -282,6 +284,7 @@ class VDGNS(Simulator):
     """
 
     model_name = "vdgns"
+    takes_video = True
 
     def __init__(
         self,
@@ -329,6 +332,7 @@ class Baseline(Simulator):
     """The paper's baseline: the same GNS with P = one-hot material class (4 values)."""
 
     model_name = "baseline"
+    takes_video = False
 
     def __init__(
         self,
