@@ -237,7 +237,7 @@ class EvaluationCallback(Callback):
     """
 
     key: ClassVar[str] = ""
-    video_only: ClassVar[bool] = False  # applies to VDGNS only (the baseline has no video)
+    video_only: ClassVar[bool] = False  # applies only to a model that takes_video (VDGNS)
 
     def __init__(self, every_n_epochs: int | None = None) -> None:
         if every_n_epochs is not None and every_n_epochs < 1:
@@ -256,7 +256,7 @@ class EvaluationCallback(Callback):
         return bool(n) and not trainer.sanity_checking and (trainer.current_epoch + 1) % n == 0
 
     def applies(self, pl_module: LightningModule) -> bool:
-        return not self.video_only or evaluation.uses_video(pl_module)
+        return not self.video_only or pl_module.takes_video
 
     def on_validation_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.fresh = False

@@ -70,20 +70,14 @@ __all__ = [
     "one_step",
     "rollouts",
     "silhouette_vs_length",
-    "uses_video",
 ]
 
 
 # --------------------------------------------------------------------------- helpers
 
 
-def uses_video(model) -> bool:
-    """True for a model whose physical encoding comes from a video (VDGNS)."""
-    return hasattr(model, "encode_video")
-
-
 def _require_video(model, what: str) -> None:
-    if not uses_video(model):
+    if not model.takes_video:
         raise ValueError(
             f"{what} needs a VDGNS model: the {getattr(model, 'model_name', 'given')} model has "
             f"no video encoder"
@@ -225,7 +219,7 @@ def _state_mse(
 
 def _video_table(model, ds: StateDataset) -> Tensor | None:
     """(K, P) encodings of every trajectory's video on the device (VDGNS), else None."""
-    if not uses_video(model):
+    if not model.takes_video:
         return None
     return _encode(model, read_videos(ds, range(ds.n_traj), None))
 
@@ -512,7 +506,7 @@ def rollouts(
     material = torch.from_numpy(ds.material_index[trajs])
     device = _device(model)
     with evaluating(model):
-        if uses_video(model):
+        if model.takes_video:
             encoding = _encode(model, read_videos(ds, videos, None))
         else:
             encoding = model.one_hot(material.to(device))

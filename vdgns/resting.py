@@ -153,7 +153,7 @@ def resting_pile(
     index = torch.full((len(trajs),), MATERIALS.index(material), device=device)
     motion, height, passed = {}, {}, {}
     with evaluating(model):
-        if hasattr(model, "encode_video"):
+        if model.takes_video:
             from vdgns.evaluation import _encode, _others_of_class, read_videos
 
             rng = np.random.default_rng(0)

@@ -426,7 +426,7 @@ def encode(trained: TrainedRun, video: np.ndarray | None, material: str | None) 
 
     model = trained.model
     with torch.no_grad():
-        if trained.model_name == "baseline":
+        if not trained.model.takes_video:
             index = torch.tensor([MATERIALS.index(material)], device=model.device)
             return model.one_hot(index)[0].cpu().numpy()
         frames = torch.from_numpy(video)[None].to(model.device)
@@ -643,7 +643,7 @@ def choose_video(
     VDGNS needs ``--video`` or ``--test-video``; the baseline needs a material (``--material``,
     else the test state's or test video's) and ignores any video.
     """
-    if trained.model_name == "baseline":
+    if not trained.model.takes_video:
         material = args.material or state_material
         if args.test_video is not None and material is None:
             test = read_test_video(trained, args.test_video, args.data_root, args.data_verify)
