@@ -20,8 +20,6 @@ well P tells the material of unseen videos) also ``comparison/encoding.md`` and
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import math
 import os
@@ -194,32 +192,6 @@ def load_evaluation(uri: str, run) -> Evaluation:
 # --------------------------------------------------------------------------- the comparison
 
 
-def table_to_csv(table: dict[str, dict[str, float]]) -> str:
-    """CSV of :func:`vdgns.metrics.compare_tables`: unscaled values, full precision."""
-    cols = [
-        "vdgns",
-        "vdgns_std",
-        "vdgns_ci95",
-        "baseline",
-        "baseline_std",
-        "baseline_ci95",
-        "ratio",
-        "encoding_variance",
-        "vdgns_ci_low",
-        "vdgns_ci_high",
-        "baseline_ci_low",
-        "baseline_ci_high",
-        "ratio_ci_low",
-        "ratio_ci_high",
-    ]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["material", *cols])
-    for m, row in table.items():
-        w.writerow([m, *(repr(float(row[c])) for c in cols)])
-    return buf.getvalue()
-
-
 def common_time(evaluations: Sequence[Evaluation]) -> np.ndarray | None:
     """The rollout time axis the runs share (the shortest one, when the others extend it)."""
     if not evaluations or any(e.time is None or not e.rollout for e in evaluations):
@@ -314,6 +286,8 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
     import mlflow
     from mlflow.entities import Metric
 
+    from vdgns.metrics import COMPARISON_CSV_COLUMNS, table_to_csv
+
     client = mlflow.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
     exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
@@ -338,7 +312,9 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
     run_id = run.info.run_id
     try:
         client.log_text(run_id, cmp.markdown, "comparison/table1.md")
-        client.log_text(run_id, table_to_csv(cmp.table), "comparison/table1.csv")
+        client.log_text(
+            run_id, table_to_csv(cmp.table, COMPARISON_CSV_COLUMNS), "comparison/table1.csv"
+        )
         payload = {
             "vdgns_run": cmp.vdgns.run_id,
             "baseline_run": cmp.baseline.run_id,

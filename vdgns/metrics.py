@@ -47,6 +47,8 @@ from vdgns.schema import MATERIALS
 __all__ = [
     "MATERIALS",
     "BOOTSTRAP_RESAMPLES",
+    "COMPARISON_CSV_COLUMNS",
+    "ONE_STEP_CSV_COLUMNS",
     "bootstrap_mean_ci",
     "bootstrap_ratio_ci",
     "bootstrap_weights",
@@ -353,24 +355,51 @@ def table_to_markdown(table: Mapping[str, Mapping[str, float]], scale: float = 1
     return "\n".join(lines) + "\n"
 
 
-def table_to_csv(table: Mapping[str, Mapping[str, float]]) -> str:
-    """CSV of a :func:`one_step_mse_table`, unscaled values at full precision."""
+#: CSV columns of a :func:`one_step_mse_table` (header -> row key).
+ONE_STEP_CSV_COLUMNS: dict[str, str] = {
+    "count": "count",
+    "mse_mean": "mean",
+    "mse_std": "std",
+    "mse_ci95": "ci95",
+    "encoding_variance": "encoding_variance",
+    "mse_ci_low": "ci_low",
+    "mse_ci_high": "ci_high",
+    "n_trajectories": "n_trajectories",
+}
+#: CSV columns of a :func:`compare_tables` table (header = row key).
+COMPARISON_CSV_COLUMNS: tuple[str, ...] = (
+    "vdgns", "vdgns_std", "vdgns_ci95", "baseline", "baseline_std", "baseline_ci95", "ratio",
+    "encoding_variance", "vdgns_ci_low", "vdgns_ci_high", "baseline_ci_low", "baseline_ci_high",
+    "ratio_ci_low", "ratio_ci_high",
+)  # fmt: skip
+
+
+def table_to_csv(
+    table: Mapping[str, Mapping[str, Any]],
+    columns: Mapping[str, str] | Sequence[str] = ONE_STEP_CSV_COLUMNS,
+) -> str:
+    """CSV of a per-material table ``{material: {key: value}}``, unscaled, at full precision.
+
+    One ``material`` column, then one per entry of ``columns`` (``{header: row key}``, or the
+    keys themselves as headers): :data:`ONE_STEP_CSV_COLUMNS` for a :func:`one_step_mse_table`,
+    :data:`COMPARISON_CSV_COLUMNS` for :func:`compare_tables`. Integers are written as integers,
+    other numbers with ``repr(float)``, a key the row lacks as an empty cell.
+    """
+    if not isinstance(columns, Mapping):
+        columns = {c: c for c in columns}
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(
-        ["material", "count", "mse_mean", "mse_std", "mse_ci95", "encoding_variance",
-         "mse_ci_low", "mse_ci_high", "n_trajectories"]
-    )  # fmt: skip
+    w.writerow(["material", *columns])
     for m, row in table.items():
-        enc = row.get("encoding_variance", np.nan)
-        w.writerow(
-            [m, int(row["count"])]
-            + [repr(float(row[k])) for k in ("mean", "std", "ci95")]
-            + [repr(float(enc))]
-            + [repr(float(row.get(k, np.nan))) for k in ("ci_low", "ci_high")]
-            + [row.get("n_trajectories", "")]
-        )
+        cells = [row.get(k) for k in columns.values()]
+        w.writerow([m, *("" if v is None else _csv_number(v) for v in cells)])
     return buf.getvalue()
+
+
+def _csv_number(v: Any) -> str:
+    if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+        return str(int(v))
+    return repr(float(v))
 
 
 def compare_tables(
