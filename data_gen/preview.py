@@ -21,11 +21,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from vdgns.plots import save_gif
 from vdgns.schema import SchemaError, Trajectory, read_trajectory, validate
 
 #: Seconds between simulation frames.
@@ -111,7 +111,7 @@ def write_animation(traj: Trajectory, path: str | Path, fps: int | None = None) 
     colour = MATERIAL_COLOURS.get(traj.material, "tab:blue")
 
     fig = Figure(figsize=(5.0, 2.7), dpi=80, layout="constrained")
-    FigureCanvasAgg(fig)
+    canvas = FigureCanvasAgg(fig)
     left, right = fig.subplots(1, 2)
     p0 = traj.position[0]
     scatter = left.scatter(
@@ -122,16 +122,15 @@ def write_animation(traj: Trajectory, path: str | Path, fps: int | None = None) 
     _draw_box(right)
     title = fig.suptitle("", fontsize=9)
 
-    def update(vf: int) -> tuple:
+    frames = []
+    for vf in range(traj.video.shape[0]):
         sf = _sim_frame(traj, vf)
         scatter.set_offsets(traj.position[sf])
         image.set_data(traj.video[vf])
         title.set_text(f"{traj.material}  t = {sf * FRAME_DT:.2f} s")
-        return scatter, image, title
-
-    anim = FuncAnimation(fig, update, frames=traj.video.shape[0], blit=False)
-    anim.save(str(path), writer=PillowWriter(fps=fps))
-    return path
+        canvas.draw()
+        frames.append(np.asarray(canvas.buffer_rgba())[..., :3].copy())
+    return save_gif(frames, path, fps)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -26,6 +26,7 @@ from vdgns.metrics import MATERIALS, kde_grid, kde_levels, material_name
 __all__ = [
     "MATERIAL_COLOURS",
     "MODEL_LINESTYLES",
+    "draw_particles",
     "material_colour",
     "plot_figure1",
     "plot_friction_sweep",
@@ -35,6 +36,7 @@ __all__ = [
     "plot_rollout_error",
     "plot_rollout_frames",
     "plot_silhouette",
+    "save_gif",
     "write_rollout_gif",
 ]
 
@@ -52,6 +54,7 @@ UNIT_BOX: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 1.0), (0.0, 1
 LENGTH_UNIT = "box units"  # positions live in the unit square
 
 Bounds = Sequence[Sequence[float]]
+Frame = Image.Image | np.ndarray
 
 
 def material_colour(m: Any) -> str:
@@ -466,15 +469,17 @@ def _hex_rgb(colour: str) -> tuple[int, int, int]:
     return int(h[0:2], 16), int(h[2:4], 16), int(h[4:6], 16)
 
 
-def _draw_particles(
+def draw_particles(
     draw: ImageDraw.ImageDraw,
     xy: np.ndarray,
     bounds: Bounds,
     size: int,
     x_off: int,
-    fill: int,
+    fill: int | tuple[int, int, int],
     radius: float,
 ) -> None:
+    """Draw the finite particles ``xy`` (N, 2) of the box ``bounds`` as discs of ``radius`` px
+    on a ``size`` x ``size`` panel whose left edge is at ``x_off`` (y up, row 0 = top)."""
     (x0, x1), (y0, y1) = bounds
     ok = np.isfinite(xy).all(axis=1)
     u = (xy[ok, 0] - x0) / (x1 - x0) * (size - 1)
@@ -526,15 +531,28 @@ def write_rollout_gif(
         for k, (data, name) in enumerate(((true, "true"), (pred, "predicted"))):
             x_off = k * (size + gap)
             draw.rectangle([x_off, 0, x_off + size - 1, size - 1], outline=1)  # the box walls
-            _draw_particles(draw, data[f], bounds, size, x_off, 3, radius)
+            draw_particles(draw, data[f], bounds, size, x_off, 3, radius)
             draw.text((x_off + 3, size), name, fill=2)
         draw.text((2 * size + gap - 34, size), f"{f:4d}", fill=2)
         frames.append(img)
-    frames[0].save(
+    return save_gif(frames, path, fps)
+
+
+def save_gif(frames: Sequence[Frame], path: str | os.PathLike, fps: float = 20.0):
+    """Write ``frames`` as a looping animated GIF at ``fps`` frames per second; returns ``path``.
+
+    The one animation writer of the project (rollouts, simulations, data previews). A frame is
+    a PIL image or an ``(H, W, 3|4)`` uint8 array; each is shown ``1000 / fps`` ms (at least
+    20 ms).
+    """
+    images = [f if isinstance(f, Image.Image) else Image.fromarray(np.asarray(f)) for f in frames]
+    if not images:
+        raise ValueError(f"{path}: an animation needs at least one frame")
+    images[0].save(
         path,
         format="GIF",
         save_all=True,
-        append_images=frames[1:],
+        append_images=images[1:],
         duration=max(20, round(1000 / fps)),
         loop=0,
         optimize=True,

@@ -539,18 +539,13 @@ def write_trajectory(path: str | Path, sim: Simulation) -> Path:
     return path
 
 
-def _pixels(xy: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Box coordinates (unit square, y up) -> pixel column and row (row 0 = top)."""
-    return xy[..., 0] * (size - 1), (1.0 - xy[..., 1]) * (size - 1)
-
-
 def write_animation(
     path: str | Path, sim: Simulation, bounds: np.ndarray, stride: int = 5, size: int = 160
 ) -> Path:
     """GIF, real time at stride 5 (20 fps): the video (looped), the prediction, the truth."""
     from PIL import Image, ImageDraw
 
-    from vdgns.plots import material_colour
+    from vdgns.plots import UNIT_BOX, draw_particles, material_colour, save_gif
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -559,7 +554,7 @@ def write_animation(
     panels = ["video"] if sim.video is not None else []
     panels += ["predicted"] + (["true"] if sim.truth is not None else [])
     gap, r = 4, max(1.0, size / 100)
-    (wx0, wx1), (wy0, wy1) = _pixels(np.asarray(bounds, dtype=float).T, size)  # the walls
+    (wx0, wy0), (wx1, wy1) = np.asarray(bounds, dtype=float).T * (size - 1)  # the walls
     frames = []
     for j, f in enumerate(range(0, len(sim.positions), stride)):
         img = Image.new("RGB", (len(panels) * (size + gap) - gap, size + 14), "white")
@@ -570,17 +565,15 @@ def write_animation(
                 frame = Image.fromarray(sim.video[j % len(sim.video)]).resize((size, size))
                 img.paste(frame, (x_off, 0))
             else:
-                draw.rectangle([x_off + wx0, wy1, x_off + wx1, wy0], outline=(160, 160, 160))
+                top, bottom = size - 1 - wy1, size - 1 - wy0
+                draw.rectangle([x_off + wx0, top, x_off + wx1, bottom], outline=(160, 160, 160))
                 data = sim.positions if name == "predicted" else sim.truth
                 if f < len(data):
-                    xy = data[f][np.isfinite(data[f]).all(axis=1)]
-                    for u, v in zip(*_pixels(xy, size)):
-                        draw.ellipse([x_off + u - r, v - r, x_off + u + r, v + r], fill=colour)
+                    draw_particles(draw, data[f], UNIT_BOX, size, x_off, colour, r)
             draw.text((x_off + 3, size + 1), name, fill=(60, 60, 60))
         draw.text((img.width - 48, size + 1), f"{sim.time[f]:.2f} s", fill=(60, 60, 60))
         frames.append(img)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=50, loop=0)
-    return path
+    return save_gif(frames, path, fps=20.0)
 
 
 # --------------------------------------------------------------------------- command line
