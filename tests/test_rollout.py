@@ -203,6 +203,8 @@ def test_graphs_use_the_models_statistics(baseline, tiny_data, dm):
 class Damped(ConstantAcceleration):
     """Stops every particle in one step (a = -v): a pile that stays exactly where it is."""
 
+    takes_video = False  # P is the one-hot class, as the baseline's
+
     def __init__(self, stats: Stats) -> None:
         super().__init__([0.0, 0.0], stats)
         self.dummy = torch.nn.Parameter(torch.zeros(1))

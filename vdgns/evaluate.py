@@ -20,8 +20,6 @@ import inspect
 import json
 import os
 import sys
-import tempfile
-from pathlib import Path
 
 from vdgns import tracking
 from vdgns.fit import PRESETS, UsageError
@@ -72,77 +70,6 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help="test batches of the test loop's test/* metrics: a fraction (1.0 = all) or a count",
     )
     return p.parse_args(argv)
-
-
-# ---------------------------------------------------------------------------- the model
-
-
-def checkpoint_model_name(path: Path) -> str:
-    """ "vdgns" or "baseline": a checkpoint with video encoder weights is a VDGNS one."""
-    import torch
-
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same answer
-        raise UsageError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
-    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
-    if not state:
-        raise UsageError(f"{path} is not a Lightning checkpoint of vdgns.fit (no state_dict)")
-    return "vdgns" if any(k.startswith("video_encoder.") for k in state) else "baseline"
-
-
-def load_model(uri: str, run, checkpoint: str | None):
-    """The run's model: ``--checkpoint``, else ``runs:/ID/model``, else a checkpoint artifact."""
-    import mlflow
-    from mlflow.exceptions import MlflowException
-
-    from vdgns.modules import MODELS
-
-    run_id, tag = run.info.run_id, run.data.tags.get("model")
-    if checkpoint is not None:
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise UsageError(f"--checkpoint {path} does not exist")
-        kind = checkpoint_model_name(path)
-        if tag is not None and kind != tag:
-            raise UsageError(
-                f"--checkpoint {path} is a {kind} checkpoint but run {run_id} is a {tag} run: "
-                f"pass a checkpoint of this run, or the run id of that checkpoint"
-            )
-        return MODELS[kind].load_from_checkpoint(path, map_location="cpu", weights_only=False)
-    mlflow.set_tracking_uri(uri)
-    try:
-        model = mlflow.pytorch.load_model(f"runs:/{run_id}/model", map_location="cpu")
-    except (MlflowException, OSError):
-        model = _model_from_checkpoint_artifact(uri, run, tag)
-    if tag is not None and getattr(model, "model_name", None) != tag:
-        raise UsageError(f"the model of run {run_id} is not a {tag} model")
-    return model
-
-
-def _model_from_checkpoint_artifact(uri: str, run, tag: str | None):
-    import mlflow
-
-    from vdgns.modules import MODELS
-
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    run_id = run.info.run_id
-    try:
-        names = [Path(a.path).name for a in client.list_artifacts(run_id, "checkpoints")]
-    except Exception:  # noqa: BLE001 - an unreachable artifact store: no checkpoint either
-        names = []
-    ckpts = sorted(n for n in names if n.endswith(".ckpt"))
-    if not ckpts:
-        raise UsageError(
-            f"run {run_id} has no logged model (runs:/{run_id}/model) and no checkpoint "
-            f"artifact: pass --checkpoint PATH"
-        )
-    name = next((n for n in ckpts if n.startswith("best")), ckpts[-1])
-    local = Path(client.download_artifacts(run_id, f"checkpoints/{name}", tempfile.mkdtemp()))
-    kind = checkpoint_model_name(local)
-    if tag is not None and kind != tag:
-        raise UsageError(f"checkpoint {name} of run {run_id} is a {kind} one, the run a {tag}")
-    return MODELS[kind].load_from_checkpoint(local, map_location="cpu", weights_only=False)
 
 
 # ---------------------------------------------------------------------------- the data
@@ -224,30 +151,33 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
             f"{tags['dataset_hash']}",
             file=sys.stderr,
         )
-    model = load_model(uri, run, args.checkpoint)
+    model = tracking.load_model(uri, run, args.checkpoint)
 
     import lightning as L
     from lightning.pytorch.loggers import MLFlowLogger
 
     from vdgns.callbacks import default_callbacks
+    from vdgns.quiet import no_leafspec_warning, no_litlogger_tip
 
     callbacks = default_callbacks(preset, args.config)
     step = _last_step(uri, args.run_id)
     for cb in callbacks:
         cb.log_step = step
     logger = MLFlowLogger(tracking_uri=uri, run_id=args.run_id)
-    trainer = L.Trainer(
-        logger=logger,
-        callbacks=callbacks,
-        accelerator=args.accelerator,
-        devices=1,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        limit_test_batches=args.limit_test_batches,
-    )
+    with no_litlogger_tip():
+        trainer = L.Trainer(
+            logger=logger,
+            callbacks=callbacks,
+            accelerator=args.accelerator,
+            devices=1,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            limit_test_batches=args.limit_test_batches,
+        )
     print(f"evaluating {tags.get('model')} run {args.run_id} on {dm.root} (preset {preset})")
-    trainer.test(model, datamodule=dm, verbose=False)
+    with no_leafspec_warning():
+        trainer.test(model, datamodule=dm, verbose=False)
 
     logged = {cb.key: cb.logged for cb in callbacks}
     for cb in callbacks:

@@ -245,6 +245,7 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
 
     p = argparse.ArgumentParser(prog="python -m vdgns.resting", description=__doc__.split("\n")[0])
     p.add_argument("--run-id", required=True, help="MLflow run of `python -m vdgns.fit`")
+    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
     p.add_argument("--materials", nargs="+", default=["sand", "snow"])
     p.add_argument("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
     p.add_argument("--steps", type=int, default=300, help="predicted frames (default 300)")
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
     args = p.parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
-    trained = load_trained_run(uri, args.run_id)
+    trained = load_trained_run(uri, args.run_id, checkpoint=args.checkpoint)
     dm = VideoStateDataModule(root=str(trained.data_root(args.data_root)))
     results = [
         resting_pile(trained.model, dm, m, start=args.start, steps=args.steps)

@@ -6,7 +6,8 @@ VideoEncoder, and rolls the GNS out from an initial state of your choice::
     python -m vdgns.simulate --run-id ID --video clip.gif --disc 0.5 0.6 0.2 --seconds 3
     python -m vdgns.simulate --run-id ID --test-video 3 --test-state 5 --out outputs/traj.npz
 
-The video: ``--video FILE`` (``.npy``/``.npz`` array (F, H, W, 3) uint8, ``.gif``, or ``.mp4``
+The model is the run's logged model (``--checkpoint PATH``: one of its checkpoints instead;
+:func:`vdgns.tracking.load_model`). The video: ``--video FILE`` (``.npy``/``.npz`` array (F, H, W, 3) uint8, ``.gif``, or ``.mp4``
 etc., read with imageio's bundled ffmpeg) or ``--test-video K``, the video
 of test trajectory K of the run's data set. A video that is grey, RGBA, channels-first, float or
 of another (near-square) size is converted to (F, 64, 64, 3) uint8, and every conversion is
@@ -265,20 +266,15 @@ class TrainedRun:
         return int(v) if v not in (None, "", "None", "null") else None
 
 
-def load_trained_run(uri: str, run_id: str, device: str = "cpu") -> TrainedRun:
-    """Load ``runs:/<run_id>/model`` and the run's data set metadata."""
+def load_trained_run(
+    uri: str, run_id: str, device: str = "cpu", checkpoint: str | None = None
+) -> TrainedRun:
+    """The run's model (:func:`vdgns.tracking.load_model`: ``checkpoint``, else the logged
+    model, else a checkpoint artifact) in eval mode and the run's data set metadata."""
     import mlflow
-    from mlflow.exceptions import MlflowException
 
     run = tracking.get_run(uri, run_id)
-    mlflow.set_tracking_uri(uri)
-    try:
-        model = mlflow.pytorch.load_model(f"runs:/{run_id}/model", map_location=device)
-    except (MlflowException, OSError) as e:
-        raise tracking.TrackingError(
-            f"run {run_id} has no loadable model 'model' ({str(e).splitlines()[0]}); only runs "
-            f"of `python -m vdgns.fit` that finished training log one"
-        ) from None
+    model = tracking.load_model(uri, run, checkpoint, device)
     model.to(device).eval()
     client = mlflow.MlflowClient(tracking_uri=uri)
     metadata = {}
@@ -585,6 +581,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Simulate the material of a video with a trained VDGNS model (MLflow run).",
     )
     p.add_argument("--run-id", required=True, help="MLflow run of `python -m vdgns.fit`")
+    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
     v = p.add_mutually_exclusive_group()
     v.add_argument("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
     v.add_argument("--test-video", type=int, metavar="K", help="the video of test trajectory K")
@@ -683,7 +680,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
         raise SimulationError(f"--seconds {args.seconds:g} must be positive")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
     tracking.prepare_store(uri)
-    trained = load_trained_run(uri, args.run_id, args.device)
+    trained = load_trained_run(uri, args.run_id, args.device, args.checkpoint)
     n_steps = max(1, round(args.seconds / trained.dt))
 
     if args.test_state is not None:

@@ -1,5 +1,6 @@
 """MLflow plumbing shared by the entry points: where the store is, a fast reachability check,
-the logger of a run, and finding runs again (by id, or the latest of a model)."""
+the logger of a run, finding runs again (by id, or the latest of a model) and loading the
+trained model of a run (:func:`load_model`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from vdgns.errors import UsageError
 
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 
@@ -130,6 +133,79 @@ def latest_run(uri: str, experiment: str, model: str | None = None, finished_onl
         max_results=1,
     )
     return runs[0] if runs else None
+
+
+def load_model(uri: str, run, checkpoint: str | os.PathLike | None = None, device: str = "cpu"):
+    """The trained model of ``run`` (an MLflow run or its id), on ``device``.
+
+    ``checkpoint`` (a ``.ckpt`` of the run) when given, else the run's logged model
+    (``runs:/ID/model``), else its best (or last) checkpoint artifact. A :class:`UsageError`
+    says which when the checkpoint is missing or unreadable, is of another model than the run's
+    ``model`` tag, or the run has neither a logged model nor a checkpoint artifact.
+    """
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
+    if isinstance(run, str):
+        run = get_run(uri, run)
+    run_id, tag = run.info.run_id, run.data.tags.get("model")
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise UsageError(f"--checkpoint {path} does not exist")
+        return _load_checkpoint(path, tag, run_id, f"--checkpoint {path}", device)
+    mlflow.set_tracking_uri(uri)
+    try:
+        model = mlflow.pytorch.load_model(f"runs:/{run_id}/model", map_location=device)
+    except (MlflowException, OSError):
+        return _load_checkpoint_artifact(uri, run_id, tag, device)
+    if tag is not None and getattr(model, "model_name", None) != tag:
+        raise UsageError(f"the model of run {run_id} is not a {tag} model")
+    return model
+
+
+def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device: str):
+    """The model of a Lightning checkpoint of ``vdgns.fit``, checked against the run's tag."""
+    import torch
+
+    from vdgns.modules import MODELS
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same answer
+        raise UsageError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not state:
+        raise UsageError(f"{path} is not a Lightning checkpoint of vdgns.fit (no state_dict)")
+    kind = "vdgns" if any(k.startswith("video_encoder.") for k in state) else "baseline"
+    if tag is not None and kind != tag:
+        raise UsageError(
+            f"{name} is a {kind} checkpoint but run {run_id} is a {tag} run: pass a checkpoint "
+            f"of this run, or the run id of that checkpoint"
+        )
+    return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False)
+
+
+def _load_checkpoint_artifact(uri: str, run_id: str, tag: str | None, device: str):
+    """The model of the run's best (else last) checkpoint artifact."""
+    import tempfile
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    try:
+        names = [Path(a.path).name for a in client.list_artifacts(run_id, "checkpoints")]
+    except Exception:  # noqa: BLE001 - an unreachable artifact store: no checkpoint either
+        names = []
+    ckpts = sorted(n for n in names if n.endswith(".ckpt"))
+    if not ckpts:
+        raise UsageError(
+            f"run {run_id} has no logged model (runs:/{run_id}/model) and no checkpoint "
+            f"artifact (runs of `python -m vdgns.fit` log both): pass --checkpoint PATH"
+        )
+    name = next((n for n in ckpts if n.startswith("best")), ckpts[-1])
+    local = Path(client.download_artifacts(run_id, f"checkpoints/{name}", tempfile.mkdtemp()))
+    return _load_checkpoint(local, tag, run_id, f"checkpoint {name}", device)
 
 
 def ui_command(uri: str) -> str:

@@ -8,7 +8,7 @@ import mlflow
 import numpy as np
 import torch
 
-from vdgns import evaluate, evaluation
+from vdgns import evaluation, tracking
 from vdgns.data import VideoStateDataModule
 from vdgns.schema import MATERIALS
 
@@ -17,7 +17,7 @@ stride = int(sys.argv[3]) if len(sys.argv) > 3 else 10
 ckpt = sys.argv[4] if len(sys.argv) > 4 else None
 uri = "sqlite:///mlflow.db"
 run = mlflow.MlflowClient(uri).get_run(run_id)
-model = evaluate.load_model(uri, run, ckpt).eval()
+model = tracking.load_model(uri, run, ckpt).eval()
 dm = VideoStateDataModule(root=root)
 ds = dm.dataset("test", stride)
 states = np.arange(len(ds))
