@@ -4,6 +4,7 @@ LightningModules, and ``python -m vdgns.fit`` end to end into a real MLflow stor
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing
 import os
 
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import fit_run
 from vdgns import fit
 from vdgns.data import DataError, PairedSampler, VideoStateDataModule, collate
 from vdgns.features import NoiseConfig, build_graph
@@ -348,6 +350,27 @@ def test_fit_end_to_end(model, tiny_data, tmp_path, monkeypatch, capsys):
     assert type(loaded).__name__ == {"vdgns": "VDGNS", "baseline": "Baseline"}[model]
     assert bool(loaded.stats_ready)
     torch.testing.assert_close(loaded.acc_std, torch.tensor(meta["acc_std"], dtype=torch.float32))
+
+
+def test_fit_output_has_no_third_party_noise(tiny_data, tmp_path, recwarn):
+    """Fit, test and model logging without Lightning's litlogger tip, torch's LeafSpec
+    deprecation (raised by Lightning once per stage) or MLflow's pickle warning; Lightning's
+    other lines still come through."""
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    loggers = [logging.getLogger(name) for name in ("lightning", "lightning.pytorch", "mlflow")]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        fit_run("baseline", tiny_data, tmp_path)
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
+    lines = [r.getMessage() for r in records] + [str(w.message) for w in recwarn]
+    for noise in ("Tip: For seamless cloud logging", "LeafSpec", "by Pickle or CloudPickle"):
+        assert not [line for line in lines if noise in line], noise
+    assert any(line.startswith("GPU available") for line in lines)
 
 
 def test_fit_help_and_usage_errors(capsys):

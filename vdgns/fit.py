@@ -63,6 +63,7 @@ def build_cli(model: str, preset: str, args: list[str]):
 
     from vdgns.data import VideoStateDataModule
     from vdgns.modules import MODELS
+    from vdgns.quiet import no_litlogger_tip
 
     class CLI(LightningCLI):
         def add_arguments_to_parser(self, parser) -> None:
@@ -102,20 +103,21 @@ def build_cli(model: str, preset: str, args: list[str]):
     description = f"Train {model} ({'--model vdgns|baseline'}); preset {preset!r}. " + (
         __doc__ or ""
     )
-    return CLI(
-        MODELS[model],
-        VideoStateDataModule,
-        args=args,
-        run=False,
-        save_config_callback=None,
-        seed_everything_default=0,
-        auto_configure_optimizers=False,
-        parser_kwargs={
-            "default_config_files": config_files(model, preset),
-            "description": description,
-            "prog": "python -m vdgns.fit",
-        },
-    )
+    with no_litlogger_tip():
+        return CLI(
+            MODELS[model],
+            VideoStateDataModule,
+            args=args,
+            run=False,
+            save_config_callback=None,
+            seed_everything_default=0,
+            auto_configure_optimizers=False,
+            parser_kwargs={
+                "default_config_files": config_files(model, preset),
+                "description": description,
+                "prog": "python -m vdgns.fit",
+            },
+        )
 
 
 def check_options(parser, args) -> None:
@@ -172,6 +174,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
     from vdgns import tracking
     from vdgns.checkpoint import AtomicCheckpointIO
     from vdgns.logger import ResumableMLFlowLogger
+    from vdgns.quiet import no_leafspec_warning
     from vdgns.version import code_version
 
     cfg = cli.config
@@ -259,7 +262,8 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 (Path(tmp) / "metadata.json").write_text(json.dumps(meta, indent=2))
                 logger.experiment.log_artifact(run_id, str(Path(tmp) / "config.yaml"))
                 logger.experiment.log_artifact(run_id, str(Path(tmp) / "metadata.json"))
-    trainer.fit(model, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    with no_leafspec_warning():
+        trainer.fit(model, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None)
     if trainer.interrupted:
         if rank0:
             print(
@@ -270,7 +274,8 @@ def run(cli, model_name: str, preset: str) -> str | None:
         best = next(
             (cb.best_model_path for cb in trainer.checkpoint_callbacks if cb.best_model_path), ""
         )
-        trainer.test(model, datamodule=dm, ckpt_path=best or None, verbose=False)
+        with no_leafspec_warning():
+            trainer.test(model, datamodule=dm, ckpt_path=best or None, verbose=False)
     if not rank0:
         return None
     _log_model(uri, run_id, model, trainer)
@@ -285,13 +290,15 @@ def _log_model(uri: str, run_id: str, model, trainer) -> None:
     """Checkpoints as artifacts and the model with ``mlflow.pytorch`` (loadable by run id)."""
     import mlflow
 
+    from vdgns.quiet import no_pickle_warning
+
     client = mlflow.MlflowClient(tracking_uri=uri)
     for cb in trainer.checkpoint_callbacks:
         for path in {cb.best_model_path, cb.last_model_path} - {""}:
             if os.path.exists(path):
                 client.log_artifact(run_id, path, artifact_path="checkpoints")
     mlflow.set_tracking_uri(uri)
-    with mlflow.start_run(run_id=run_id):
+    with mlflow.start_run(run_id=run_id), no_pickle_warning():
         trainer_ref, model._trainer = model._trainer, None  # do not pickle the trainer
         try:
             mlflow.pytorch.log_model(
