@@ -11,9 +11,10 @@ The model is the run's logged model (``--checkpoint PATH``: one of its checkpoin
 (F, H, W, 3) uint8, ``.gif``, or ``.mp4`` etc., read with imageio's bundled ffmpeg) or
 ``--test-video K``, the video of test trajectory K of the run's data set. A video that is
 grey, RGBA, channels-first, float or of another (near-square) size is converted to
-(F, 64, 64, 3) uint8, and every conversion is printed. The initial state: ``--disc CX CY R``, a disc of particles at rest sampled as the data
-generator samples them (:func:`data_gen.mpm.make_disc`), or ``--test-state K``, test trajectory
-K at t = 1 s (where the evaluation's rollouts start; its true future is stored alongside).
+(F, 64, 64, 3) uint8, and every conversion is printed. The initial state: ``--disc CX CY R``,
+a disc of particles at rest sampled as the data generator samples them
+(:func:`data_gen.mpm.make_disc`), or ``--test-state K``, test trajectory K at t = 1 s (where
+the evaluation's rollouts start; its true future is stored alongside).
 
 A baseline run takes no video: its P is the one-hot class of ``--material`` (or of the test
 trajectory given). Writes the trajectory (``.h5`` or ``.npz``: ``positions`` (T, N, 2) of the
