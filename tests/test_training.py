@@ -356,17 +356,22 @@ def test_fit_output_has_no_third_party_noise(tiny_data, tmp_path, recwarn):
     """Fit, test and model logging without Lightning's litlogger tip, torch's LeafSpec
     deprecation (raised by Lightning once per stage) or MLflow's pickle warning; Lightning's
     other lines still come through."""
+    from lightning.fabric.utilities.rank_zero import rank_zero_module
+
     records: list[logging.LogRecord] = []
     handler = logging.Handler()
     handler.emit = records.append
-    loggers = [logging.getLogger(name) for name in ("lightning", "lightning.pytorch", "mlflow")]
+    loggers = [rank_zero_module.log, logging.getLogger("mlflow.pytorch")]  # where they log
+    levels = [logger.level for logger in loggers]
     for logger in loggers:
         logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
     try:
         fit_run("baseline", tiny_data, tmp_path)
     finally:
-        for logger in loggers:
+        for logger, level in zip(loggers, levels):
             logger.removeHandler(handler)
+            logger.setLevel(level)
     lines = [r.getMessage() for r in records] + [str(w.message) for w in recwarn]
     for noise in ("Tip: For seamless cloud logging", "LeafSpec", "by Pickle or CloudPickle"):
         assert not [line for line in lines if noise in line], noise
