@@ -1,0 +1,70 @@
+"""W1 at t = 2, 3 and 3.99 s per material, with and without the walls in the integrator.
+
+    python docs/scripts/rollout_times.py RUN_ID [--trajectories N] [--out FILE.json]
+
+Rolls every test trajectory of the run's data set (or ``N`` of them, balanced over the
+materials) out from t = 1 s with :func:`vdgns.evaluation.rollouts`, once with the walls and once
+without, and prints per material the mean W1 with its 95 % trajectory-bootstrap interval, the
+fraction of particles outside the box and the mean height error at the last frame. Logs
+nothing to MLflow (``vdgns.evaluate`` logs the default rollout, with walls).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+from vdgns import evaluation, tracking
+from vdgns.evaluate import datamodule_from_run
+
+TIMES = (2.0, 3.0, 3.99)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run_id")
+    p.add_argument("--trajectories", type=int, default=None, help="default: every test one")
+    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    run = tracking.get_run(uri, args.run_id)
+    dm = datamodule_from_run(run.data.params, None)
+    model = tracking.load_model(uri, run)
+    out: dict = {"run_id": args.run_id, "model": model.model_name, "times": TIMES}
+    print(
+        f"| {model.model_name} {args.run_id[:8]} | walls | "
+        + " | ".join(f"W1 at {t} s" for t in TIMES)
+        + " | outside at 3.99 s | height error at 3.99 s |"
+    )
+    print("| --- " * (4 + len(TIMES)) + "|")
+    for walls in (True, False):
+        r = evaluation.rollouts(model, dm, max_trajectories=args.trajectories, walls=walls, keep=0)
+        cols = [int(np.argmin(np.abs(np.asarray(r.time) - t))) for t in TIMES]
+        for m, s in r.summary.items():
+            cells = [
+                f"{s['mean'][c]:.3f} [{s['ci_low'][c]:.3f}, {s['ci_high'][c]:.3f}]" for c in cols
+            ]
+            outside = r.diagnostics["outside"][m]["mean"][-1]
+            height = r.diagnostics["height_error"][m]["mean"][-1]
+            print(f"| {m} | {walls} | " + " | ".join(cells) + f" | {outside:.3f} | {height:+.3f} |")
+            out.setdefault("walls" if walls else "no_walls", {})[m] = {
+                "w1": [float(s["mean"][c]) for c in cols],
+                "w1_ci": [[float(s["ci_low"][c]), float(s["ci_high"][c])] for c in cols],
+                "outside_final": float(outside),
+                "height_error_final": float(height),
+                "count": int(s["count"]),
+                "n_diverged": int(s["n_diverged"]),
+            }
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
