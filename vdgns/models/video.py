@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from vdgns.models.mlp import MLP
+from vdgns.models.video_sparse import first_layer
 
 __all__ = ["INPUTS", "VideoEncoder"]
 
@@ -41,6 +42,10 @@ class VideoEncoder(nn.Module):
     ``P`` is the LSTM output at the last frame, or with ``lengths`` at every video's own last
     valid frame: the LSTM is causal, so this equals encoding each video cut to its length (the
     padding after it is never read), which the silhouette-vs-video-length study relies on.
+    With ``inputs="frames"`` on full frames (Table 2) the first layer is
+    :func:`vdgns.models.video_sparse.first_layer`: on the CPU, where few pixels change from
+    frame to frame (a still camera), it works on the frame differences, in O(changed pixels),
+    with the same numbers as the dense product up to float rounding.
 
     Args:
         image_size: frame height and width in pixels (64), or ``(height, width)``.
@@ -121,6 +126,9 @@ class VideoEncoder(nn.Module):
         self.lstm = nn.LSTM(lstm_input or frame_layers[-1], lstm_hidden, batch_first=True)
         self.head = nn.Linear(lstm_hidden, encoding_dim)
         self.encoding_dim = encoding_dim
+        #: Table 2's first layer on full frames: ``None`` chooses the sparse or the dense
+        #: product by the density of the frame differences, ``True``/``False`` forces one.
+        self._sparse_first_layer: bool | None = None
 
     def reset_parameters(self) -> None:
         """Re-draw every weight with PyTorch's default initialisation."""
@@ -147,14 +155,14 @@ class VideoEncoder(nn.Module):
                 f"VideoEncoder: video must be float in [0, 1] or uint8, got {video.dtype}"
             )
         if self.inputs == "frames" and self.pool == 1 and not len(self.conv):
-            pixels = video.reshape(batch * frames, -1).to(dtype)
             first = self.frame_encoder.linears[0]
-            # uint8: the 1/255 goes into the first product (alpha), not a pass over every pixel.
-            scale = 1.0 / 255.0 if video.dtype == torch.uint8 else 1.0
-            bias = first.bias
-            if self.pixel_offset:  # W (x - o) + b = W x + (b - o * sum_j W_ij)
-                bias = bias - self.pixel_offset * first.weight.sum(1)
-            hidden = torch.addmm(bias, pixels, first.weight.t(), alpha=scale)
+            hidden = first_layer(  # sparse in the frame differences where they are sparse
+                video.reshape(batch, frames, -1),
+                first.weight,
+                first.bias,
+                self.pixel_offset,
+                self._sparse_first_layer,
+            )
             encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
         else:
             encoded = self.frame_encoder(self._flat_features(video, dtype))
