@@ -37,8 +37,9 @@ from torch import Tensor
 __all__ = ["SPARSE_MAX_DENSITY", "FramePlan", "first_layer", "plan_frames"]
 
 #: Word density (fraction of the 4-byte words of the frame differences that are not zero)
-#: above which the dense product is faster (docs/benchmarks.md).
-SPARSE_MAX_DENSITY = 0.25
+#: above which the dense product is faster: the crossover on randomly scattered changes, the
+#: sparse products' worst case (docs/benchmarks.md).
+SPARSE_MAX_DENSITY = 0.06
 
 
 @dataclass
@@ -152,7 +153,7 @@ class _SparseFirstLayer(torch.autograd.Function):
         index = (col * per)[:, None] + torch.arange(per, device=col.device)  # (nnz, per)
         offsets = torch.zeros(batch * frames, dtype=torch.long, device=col.device)
         offsets[1:] = torch.cumsum(torch.bincount(frame, minlength=batch * frames) * per, 0)[:-1]
-        table = weight.t().contiguous()  # W^T, (K, H)
+        table = weight.detach().t().contiguous()  # W^T, (K, H): no copy where W is stored so
         steps = F.embedding_bag(
             index.view(-1), table, offsets, mode="sum", per_sample_weights=values
         )  # W D_t, zero at t = 0, (B T, H)
@@ -176,9 +177,10 @@ class _SparseFirstLayer(torch.autograd.Function):
             col, frame, values = col[order], frame[order], values.view(-1, per)[order]
             count = torch.bincount(col, minlength=k_w)  # (K_w,)
             start = torch.cumsum(count, 0) - count
-            # value c of the word of entry e goes to position 4 start[w] + c n[w] + (e - start[w])
-            # of the bags of the K values (bag 4 w + c: the frames where word w changed)
-            base = 3 * start[col] + torch.arange(len(col), device=col.device)  # (nnz,)
+            # value c of the word of entry e goes to position p start[w] + c n[w] + (e - start[w])
+            # (p values per word) of the bags of the K values (bag p w + c: the frames where word
+            # w changed)
+            base = (per - 1) * start[col] + torch.arange(len(col), device=col.device)  # (nnz,)
             lanes = torch.arange(per, device=col.device)
             position = (base[:, None] + lanes * count[col][:, None]).view(-1)
             index = torch.empty_like(position)
