@@ -146,8 +146,8 @@ def test_float_frames_and_a_still_video() -> None:
 
 
 def test_encoder_same_outputs_gradients_and_state_dict(tiny_videos) -> None:
-    """The Table 2 encoder: the same P and gradients with either product, the same state
-    dict as an encoder whose first weight is stored row-major, checkpoints row-major."""
+    """The Table 2 encoder: the same P and gradients with either product; its state dict
+    loads into an encoder that uses the dense product and gives the same P."""
     torch.manual_seed(0)
     enc = VideoEncoder(pixel_offset=0.5)
     video = tiny_videos.reshape(*tiny_videos.shape[:2], 64, 64, 3)
@@ -162,29 +162,16 @@ def test_encoder_same_outputs_gradients_and_state_dict(tiny_videos) -> None:
     for k, g in results[False][1].items():
         torch.testing.assert_close(results[True][1][k], g, atol=1e-5 * float(g.abs().max()), rtol=0)
 
-    weight = enc.frame_encoder.linears[0].weight
-    assert weight.stride() == (1, 256)  # stored as W^T: no transposed copies
-    assert weight.grad.stride() == weight.stride()
     state = enc.state_dict()
-    assert all(t.is_contiguous() for t in state.values())
     buffer = io.BytesIO()
     torch.save(state, buffer)
     buffer.seek(0)
-    saved = torch.load(buffer)
-    plain = VideoEncoder(pixel_offset=0.5)
-    row_major = plain.frame_encoder.linears[0].weight
-    row_major.data = row_major.data.contiguous()
-    plain.load_state_dict(saved)
-    assert list(plain.state_dict()) == list(state)
-    for k, t in plain.state_dict().items():
-        assert torch.equal(t, state[k]), k
-    plain._sparse_first_layer = False
-    p = plain(video, lengths=[80, 41, 80, 7][: len(video)])
+    other = VideoEncoder(pixel_offset=0.5)
+    other.load_state_dict(torch.load(buffer))
+    assert list(other.state_dict()) == list(state)  # no new parameter or buffer
+    other._sparse_first_layer = False
+    p = other(video, lengths=[80, 41, 80, 7][: len(video)])
     torch.testing.assert_close(p, results[True][0], atol=1e-6, rtol=0)
-    fresh = VideoEncoder(pixel_offset=0.5)
-    fresh.load_state_dict(saved)
-    assert fresh.frame_encoder.linears[0].weight.stride() == (1, 256)
-    assert enc.state_dict(keep_vars=True)["frame_encoder.layers.0.weight"] is weight
 
 
 def test_encoder_decides_per_batch(tiny_videos, monkeypatch) -> None:
@@ -206,4 +193,3 @@ def test_encoder_decides_per_batch(tiny_videos, monkeypatch) -> None:
     with torch.no_grad():
         other(random_video().reshape(2, 6, 64, 64, 3))
     assert calls == [True, False]  # pooled frames never reach it
-    assert other.frame_encoder.linears[0].weight.is_contiguous()

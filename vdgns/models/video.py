@@ -30,15 +30,6 @@ __all__ = ["INPUTS", "VideoEncoder"]
 INPUTS = ("frames", "differences", "both", "motion")
 
 
-def _row_major_weight(module: nn.Module, state_dict: dict, prefix: str, local_metadata) -> None:
-    """State-dict post-hook: ``weight`` in the state dict row-major whatever its memory layout
-    (a parameter itself, ``keep_vars=True``, stays as it is)."""
-    key = prefix + "weight"
-    weight = state_dict.get(key)
-    if weight is not None and not isinstance(weight, nn.Parameter):
-        state_dict[key] = weight.contiguous()
-
-
 class VideoEncoder(nn.Module):
     r"""Frame MLP + LSTM video encoder, :math:`f: F^{t_1:t_n} \mapsto P`.
 
@@ -139,10 +130,6 @@ class VideoEncoder(nn.Module):
         #: product by the density of the frame differences, ``True``/``False`` forces one.
         self._sparse_first_layer: bool | None = None
         self._full_frames = inputs == "frames" and pool == 1 and not len(self.conv)
-        if self._full_frames:  # W stored as W^T (the sparse products' layout), saved row-major
-            first = self.frame_encoder.linears[0]
-            first.weight.data = first.weight.data.t().contiguous().t()
-            first.register_state_dict_post_hook(_row_major_weight)
 
     def reset_parameters(self) -> None:
         """Re-draw every weight with PyTorch's default initialisation."""

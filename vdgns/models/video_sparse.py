@@ -153,7 +153,7 @@ class _SparseFirstLayer(torch.autograd.Function):
         index = (col * per)[:, None] + torch.arange(per, device=col.device)  # (nnz, per)
         offsets = torch.zeros(batch * frames, dtype=torch.long, device=col.device)
         offsets[1:] = torch.cumsum(torch.bincount(frame, minlength=batch * frames) * per, 0)[:-1]
-        table = weight.detach().t().contiguous()  # W^T, (K, H): no copy where W is stored so
+        table = weight.detach().t().contiguous()  # W^T, (K, H)
         steps = F.embedding_bag(
             index.view(-1), table, offsets, mode="sum", per_sample_weights=values
         )  # W D_t, zero at t = 0, (B T, H)
