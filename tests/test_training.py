@@ -477,3 +477,34 @@ def test_material_balance_weights_each_material_by_its_scale(tiny_data, tmp_path
     assert "material_weight" not in Baseline().state_dict()  # the pooled loss keeps its keys
     with pytest.raises(ValueError, match="material_balance"):
         Baseline(material_balance=-1.0)
+
+
+def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
+    """``model.encoding_norm``: in training P has mean 0 and std 1 over the batch's videos
+    whatever the encoder outputs; in evaluation the running statistics apply (a lone video
+    gets the same P alone as in a batch); checkpoints keep it; without it the keys are the
+    paper's."""
+    L.seed_everything(0)
+    model = VDGNS(encoding_norm=True)
+    raw = next(iter(dm.train_dataloader()))
+    video = raw["video"]
+    model.train()
+    p = model.encode_video(video)
+    assert torch.allclose(p.mean(0), torch.zeros(4), atol=1e-5)
+    assert torch.allclose(p.std(0, unbiased=False), torch.ones(4), atol=5e-3)
+    assert model.encoding_norm.num_batches_tracked.item() == 1
+    model.encode_video(video[:1])  # a lone video in training: running statistics, no update
+    assert model.encoding_norm.num_batches_tracked.item() == 1
+    model.eval()
+    with torch.no_grad():
+        together = model.encode_video(video)
+        alone = torch.cat([model.encode_video(video[i : i + 1]) for i in range(len(video))])
+    torch.testing.assert_close(together, alone, rtol=1e-4, atol=1e-5)
+    raw_p = model.video_encoder(video)
+    assert raw_p.std(0).max() < 0.5  # the encoder's own P is small; the standardised one is not
+    path = tmp_path / "norm.ckpt"
+    torch.save({"state_dict": model.state_dict()}, path)
+    again = VDGNS(encoding_norm=True)
+    again.load_state_dict(torch.load(path)["state_dict"])
+    assert torch.equal(again.encoding_norm.running_var, model.encoding_norm.running_var)
+    assert not any("encoding_norm" in k for k in VDGNS().state_dict())

@@ -18,6 +18,9 @@ from vdgns.models import GNS, VideoEncoder
 from vdgns.schema import MATERIALS
 
 LOSSES = ("normalized", "raw")
+#: Variance floor of ``VDGNS(encoding_norm=True)``: P is standardised down to a spread of 1e-4
+#: (BatchNorm's default 1e-5 would leave a P of spread 1e-3 at a third of unit variance).
+ENCODING_NORM_EPS = 1e-8
 
 
 @dataclass
@@ -281,6 +284,10 @@ class VDGNS(Simulator):
         video_encoder: video encoder sizes (paper Table 2 by default).
         encoder_lr: Adam learning rate of the video encoder (``None``: ``lr``, as the paper);
             decayed by ``lr_decay`` like the rest.
+        encoding_norm: standardise every dimension of P over the batch's videos before the GNS
+            sees it (a ``BatchNorm1d`` without scale and shift; running statistics in
+            evaluation), so that P cannot shrink to a constant the GNS ignores. ``False``: the
+            paper's P, the encoder's tanh output as it is.
     """
 
     model_name = "vdgns"
@@ -297,6 +304,7 @@ class VDGNS(Simulator):
         lr_decay: float = 0.95,
         encoder_lr: float | None = None,
         material_balance: float = 0.0,
+        encoding_norm: bool = False,
     ) -> None:
         super().__init__(gns, encoding_dim, history, loss, lr, lr_decay, material_balance)
         ve = (
@@ -306,6 +314,8 @@ class VDGNS(Simulator):
         )
         self.save_hyperparameters(logger=False)
         self.video_encoder = VideoEncoder(encoding_dim=encoding_dim, **asdict(ve))
+        if encoding_norm:  # only then, so checkpoints without it keep their keys
+            self.encoding_norm = nn.BatchNorm1d(encoding_dim, eps=ENCODING_NORM_EPS, affine=False)
 
     def param_groups(self) -> list[dict]:
         """One group at ``lr``, or with ``encoder_lr`` the video encoder in a group of its own
@@ -322,7 +332,16 @@ class VDGNS(Simulator):
 
     def encode_video(self, video: Tensor, lengths: Tensor | None = None) -> Tensor:
         """(B, P) physical encodings of (B, F, 64, 64, 3) uint8 videos."""
-        return self.video_encoder(video, lengths=lengths)
+        p = self.video_encoder(video, lengths=lengths)
+        if self.hparams.encoding_norm:
+            norm = self.encoding_norm
+            if self.training and p.shape[0] > 1:
+                return norm(p)
+            # evaluation, or a lone video (an epoch's last batch): the running statistics
+            return F.batch_norm(
+                p, norm.running_mean, norm.running_var, training=False, eps=norm.eps
+            )
+        return p
 
     def physical_encoding(self, batch) -> Tensor:
         return self.encode_video(batch.video)

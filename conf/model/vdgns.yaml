@@ -18,6 +18,7 @@ model:
     conv_channels: []         # e.g. [16, 32, 32]: 3x3 stride-2 convolutions before the frame MLP
     motion_threshold: 0.02    # pixel change (in [0, 1]) that counts as motion
   encoder_lr: null            # Adam lr of the video encoder; null: model.lr
+  encoding_norm: false        # true: P standardised over the batch's videos before the GNS (BatchNorm, no affine)
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
