@@ -85,16 +85,16 @@ def test_dense_random_video_falls_back(dtype, offset) -> None:
 
 
 def test_density_decision_and_its_measure() -> None:
-    """The density is the fraction of changed 4-byte words of the B (T - 1) differences; the
+    """The density is the fraction of changed 8-byte words of the B (T - 1) differences; the
     sparse products are taken at most at the threshold, the dense product above it."""
-    batch, frames, k_w = 2, 5, 3072
-    still = torch.full((batch, frames, 4 * k_w), 7, dtype=torch.uint8)
+    batch, frames, k_w = 2, 5, 1536
+    still = torch.full((batch, frames, 8 * k_w), 7, dtype=torch.uint8)
     plan = plan_frames(still)
     assert plan.sparse and plan.density == 0.0 and plan.words.numel() == 0
 
     def with_changes(n_words: int) -> torch.Tensor:
         video = still.clone()
-        words = video.view(torch.int32)  # (B, T, K_w)
+        words = video.view(torch.int64)  # (B, T, K_w)
         words[0, 2, :n_words] += 1  # frame 2 differs from frames 1 and 3
         return video
 
@@ -109,7 +109,7 @@ def test_density_decision_and_its_measure() -> None:
     assert not plan_frames(with_changes(5), sparse=False).sparse
     # Changes in a single byte of a word count the word, and only it.
     one = still.clone()
-    one[1, 4, 4 * 17 + 2] = 0
+    one[1, 4, 8 * 17 + 2] = 0
     plan = plan_frames(one)
     assert plan.words.tolist() == [(1 * frames + 3) * k_w + 17] and plan.density == 1 / total
 
@@ -123,17 +123,19 @@ def test_dense_where_sparse_cannot_or_should_not_run() -> None:
         assert not plan_frames(video).sparse
     with pytest.raises(ValueError, match="at least 2 contiguous frames"):
         plan_frames(video[:, :1], sparse=True)
-    with pytest.raises(ValueError, match="fill 4-value words"):
+    with pytest.raises(ValueError, match="fill 8-value words"):
         plan_frames(video[..., :-1].contiguous(), sparse=True)
 
 
-def test_float_frames_and_a_still_video() -> None:
-    """Float frames compare exactly per value (one per word); a video that never changes has
-    no nonzero difference at all."""
+@pytest.mark.parametrize("frame_dtype", [torch.float32, torch.float64])
+def test_float_frames_and_a_still_video(frame_dtype) -> None:
+    """Float frames compare bit for bit (two float32 or one float64 value per word); a video
+    that never changes has no nonzero difference at all."""
     gen = torch.Generator().manual_seed(3)
-    video = (random_video(frames=4).float() / 255).to(torch.float64)
+    video = (random_video(frames=4).to(frame_dtype) / 255).contiguous()
     video[:, 2] = video[:, 1]  # one frame repeated: its difference is zero
     video[0, 2, 5] += 0.25
+    assert plan_frames(video, True).words.numel() < video[0, 0].numel() * 2 * 3
     w, c = weights(torch.float64)
     grad = torch.randn(8, w.shape[0], generator=gen, dtype=torch.float64)
     sparse = layer_and_grads(video, w, c, 0.5, True, grad)

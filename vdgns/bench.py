@@ -513,6 +513,103 @@ def bench_training(dm, raws: list[dict], shapes: dict, args) -> dict:
     return out
 
 
+def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
+    """(b') Table 2's first video layer (12288 -> 256 on 8 x 80 frames), dense and sparse.
+
+    :func:`vdgns.models.video_sparse.first_layer` with the dense and with the sparse products
+    on the real batches' videos: forward + backward (and forward alone) of the layer with the
+    weights of a fresh VDGNS, the density of the frame differences, and the compute step of
+    VDGNS (Table 2 encoder) with each product beside the baseline's step. Dense, sparse and
+    baseline run interleaved batch by batch, so all three see the same machine load.
+    """
+    from vdgns.models.video_sparse import SPARSE_MAX_DENSITY, first_layer, plan_frames
+    from vdgns.modules import VDGNS, Baseline
+
+    videos = [r["video"].reshape(*r["video"].shape[:2], -1) for r in raws]
+    plans = [plan_frames(v) for v in videos]
+    torch.manual_seed(0)
+    models = {"vdgns": VDGNS(), "baseline": Baseline()}
+    for m in models.values():
+        m.set_stats(dm.stats)
+    opts = {k: make_optimizer(m) for k, m in models.items()}
+    enc = models["vdgns"].video_encoder
+    lin = enc.frame_encoder.linears[0]
+    grad = torch.randn(videos[0].shape[0] * videos[0].shape[1], lin.out_features)
+
+    def layer(video: torch.Tensor, sparse: bool, backward: bool = True) -> None:
+        lin.weight.grad = lin.bias.grad = None
+        with torch.set_grad_enabled(backward):
+            out = first_layer(video, lin.weight, lin.bias, enc.pixel_offset, sparse)
+            if backward:
+                out.backward(grad)
+
+    times: dict[str, list[float]] = {
+        k: [] for k in ("dense", "sparse", "dense_forward", "sparse_forward")
+    }
+    for v in videos[:2]:
+        layer(v, False), layer(v, True)  # warm-up
+    for _ in range(rounds):
+        for v in videos:
+            for sparse, key in ((False, "dense"), (True, "sparse")):
+                for backward, suffix in ((True, ""), (False, "_forward")):
+                    t0 = time.perf_counter()
+                    layer(v, sparse, backward)
+                    times[key + suffix].append(time.perf_counter() - t0)
+    batches = [dm.make_batch(r, dm.noise) for r in raws]
+    steps: dict[str, list[float]] = {k: [] for k in ("vdgns_dense", "vdgns_sparse", "baseline")}
+    runs = (
+        ("vdgns_dense", "vdgns", False),
+        ("vdgns_sparse", "vdgns", None),
+        ("baseline", "baseline", None),
+    )
+    for b in batches[:2]:
+        for _, name, sparse in runs:
+            enc._sparse_first_layer = sparse
+            compute_step(models[name], opts[name], b)  # warm-up
+    for _ in range(rounds):
+        for b in batches:
+            for key, name, sparse in runs:
+                enc._sparse_first_layer = sparse
+                t0 = time.perf_counter()
+                compute_step(models[name], opts[name], b)
+                steps[key].append(time.perf_counter() - t0)
+    enc._sparse_first_layer = None
+    density = [p.density for p in plans]
+    out = {
+        "batch_videos": int(videos[0].shape[0]),
+        "video_frames": int(videos[0].shape[1]),
+        "density_median": float(np.median(density)),
+        "density_range": [float(min(density)), float(max(density))],
+        "density_threshold": SPARSE_MAX_DENSITY,
+        "sparse_batches": sum(p.sparse for p in plans),
+        "batches": len(plans),
+    }
+    out.update({f"{k}_s": float(np.median(v)) for k, v in times.items()})
+    out.update({f"step_{k}_s": float(np.median(v)) for k, v in steps.items()})
+    out["speedup"] = out["dense_s"] / out["sparse_s"]
+    out["step_ratio_dense"] = out["step_vdgns_dense_s"] / out["step_baseline_s"]
+    out["step_ratio_sparse"] = out["step_vdgns_sparse_s"] / out["step_baseline_s"]
+    return out
+
+
+def format_video_first_layer(v: dict) -> list[str]:
+    """The lines of (b')."""
+    lo, hi = v["density_range"]
+    return [
+        f"(b') Table 2 video encoder, first layer 12288 -> 256 on {v['batch_videos']} x "
+        f"{v['video_frames']} frames (real batches; dense, sparse, baseline interleaved)",
+        f"    density of the frame differences (changed 8-byte words): median "
+        f"{v['density_median']:.4f} ({lo:.4f}-{hi:.4f}); sparse taken in {v['sparse_batches']}/"
+        f"{v['batches']} batches (dense above {v['density_threshold']})",
+        f"    forward + backward: dense {1e3 * v['dense_s']:.1f} ms, sparse "
+        f"{1e3 * v['sparse_s']:.1f} ms ({v['speedup']:.1f}x); forward alone: dense "
+        f"{1e3 * v['dense_forward_s']:.1f} ms, sparse {1e3 * v['sparse_forward_s']:.1f} ms",
+        f"    compute step: VDGNS dense {1e3 * v['step_vdgns_dense_s']:.1f} ms, VDGNS sparse "
+        f"{1e3 * v['step_vdgns_sparse_s']:.1f} ms, baseline {1e3 * v['step_baseline_s']:.1f} ms; "
+        f"VDGNS/baseline {v['step_ratio_dense']:.2f}x dense, {v['step_ratio_sparse']:.2f}x sparse",
+    ]
+
+
 # --------------------------------------------------------------------------- (c) rollouts
 
 
@@ -813,6 +910,8 @@ def format_report(res: dict) -> str:
             "is Lightning and logging, or noise:"
         )
         lines.append("       the fit draws other batches, whose sizes vary by +-40 %)")
+    if "video_first_layer" in res:
+        lines += ["", *format_video_first_layer(res["video_first_layer"])]
     mp = r["mpm"]
     lines += [
         "",
@@ -874,6 +973,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         help="callback sizes of (d): paper (default) or tiny (a smoke test)",
     )
+    p.add_argument(
+        "--video-first-layer",
+        action="store_true",
+        help="only (b'): the video encoder's first layer and step, dense and sparse (~2 min)",
+    )
     p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
 
@@ -924,6 +1028,10 @@ def run(args: argparse.Namespace) -> dict:
     with CpuShare() as share:
         training = bench_training(dm, raws, shapes, args)
     cpu["training"] = share.as_dict()
+    print("(b') video encoder first layer, dense and sparse ...", flush=True)
+    with CpuShare() as share:
+        video_layer = bench_video_first_layer(dm, raws, args.rounds)
+    cpu["video first layer"] = share.as_dict()
     with CpuShare() as share:
         appearance = bench_appearance(root, 10 if args.quick else 40)
     cpu["re-rendering"] = share.as_dict()
@@ -954,8 +1062,33 @@ def run(args: argparse.Namespace) -> dict:
         "graphs": graphs,
         "rates": rates,
         "training": training,
+        "video_first_layer": video_layer,
         "rollout": rollout,
         "evaluation": evaluation,
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def run_video_first_layer(args: argparse.Namespace) -> dict:
+    """Only (b'), on the real batches: ``python -m vdgns.bench --video-first-layer``."""
+    from vdgns.data import VideoStateDataModule
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    machine = machine_info()
+    dm = VideoStateDataModule(root=str(ensure_data(args.root)), batch_size=8)
+    dm.setup("fit")
+    raws, _ = real_batches(dm, args.batches)
+    with CpuShare() as share:
+        res = bench_video_first_layer(dm, raws, args.rounds)
+    return {
+        "root": str(args.root),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": machine,
+        "loadavg_after": load_average(),
+        "cpu": share.as_dict(),
+        "video_first_layer": res,
         "time": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
 
@@ -964,6 +1097,22 @@ def main(argv: list[str] | None = None) -> int:
     args = configure(build_parser().parse_args(argv))
     warnings.filterwarnings("ignore")  # Lightning's advice (num_workers, ...) is not a result
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
+    if args.video_first_layer:
+        try:
+            res = run_video_first_layer(args)
+        except BenchError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        m = res["machine"]
+        print(
+            f"vdgns benchmark (b') on {res['root']} (torch {res['torch']}, {res['threads']} "
+            f"threads); load average before {m['loadavg']}, after {res['loadavg_after']}; other "
+            f"processes used {res['cpu']['cores_other_processes']:.2f} cores"
+        )
+        print("\n".join(format_video_first_layer(res["video_first_layer"])))
+        path = update_results("vdgns_video_first_layer", res, args.json)
+        print(f"\nresults: {path} (key 'vdgns_video_first_layer')")
+        return 0
     try:
         res = run(args)
     except BenchError as e:

@@ -19,8 +19,8 @@ first-frame terms are products with ``B`` rows instead of ``B * T``, and the sum
 are cumulative sums of ``(B, T, H)`` tensors, taken in float64. The result equals the dense layer
 up to float rounding, with the same parameters.
 
-Differences are found on 4-byte words (4 channels of a ``uint8`` frame, one ``float32``
-value): a word that differs contributes all its values, zeros included. :func:`plan_frames`
+Differences are found on 8-byte words (8 values of a ``uint8`` frame, 2 of a ``float32``
+one): a word that differs contributes all its values, zeros included. :func:`plan_frames`
 measures the density (the fraction of words that differ from the previous frame) per batch;
 above :data:`SPARSE_MAX_DENSITY` (a moving camera, a noisy clip), off the CPU, or where the video
 needs a gradient, the dense product is used.
@@ -36,10 +36,10 @@ from torch import Tensor
 
 __all__ = ["SPARSE_MAX_DENSITY", "FramePlan", "first_layer", "plan_frames"]
 
-#: Word density (fraction of the 4-byte words of the frame differences that are not zero)
+#: Word density (fraction of the 8-byte words of the frame differences that are not zero)
 #: above which the dense product is faster: the crossover on randomly scattered changes, the
 #: sparse products' worst case (docs/benchmarks.md).
-SPARSE_MAX_DENSITY = 0.06
+SPARSE_MAX_DENSITY = 0.07
 
 
 @dataclass
@@ -48,7 +48,7 @@ class FramePlan:
 
     Attributes:
         sparse: whether the sparse products are used.
-        density: fraction of the words (4 bytes) of the ``B (T - 1)`` frame differences that
+        density: fraction of the words (8 bytes) of the ``B (T - 1)`` frame differences that
             are not zero, in ``[0, 1]`` (``nan`` where it was not measured).
         words: ``(nnz,)`` flat indices ``(q - 1) K_w + w`` of the changed words (word ``w`` of
             the ``K_w`` per frame, frame ``q`` of the ``B T``, never a video's first), in
@@ -64,8 +64,7 @@ class FramePlan:
 
 def _word_dtype(dtype: torch.dtype) -> tuple[torch.dtype, int]:
     """Integer dtype of a word and values per word for frames of ``dtype``."""
-    size = torch.empty((), dtype=dtype).element_size()
-    return (torch.int64, 1) if size == 8 else (torch.int32, 4 // size)
+    return torch.int64, 8 // torch.empty((), dtype=dtype).element_size()
 
 
 def plan_frames(video: Tensor, sparse: bool | None = None) -> FramePlan:
