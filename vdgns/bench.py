@@ -12,6 +12,9 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     forward except the weight-only gradient of layers fed with data) at the matrix-multiply rate
     ``torch.mm`` reaches here on matrices shaped like the biggest layers, measured in the same
     run; then the whole Lightning training loop (HDF5 reads, graphs, step, logging);
+(b') the Table 2 video encoder's first layer with the dense and the sparse products
+    (:mod:`vdgns.models.video_sparse`) on the batches' videos, their density and difference,
+    and the VDGNS step with each beside the baseline's (alone: ``--video-first-layer``);
 (c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
     MPM solver making the same 3 s (300 frames);
 (d) the full evaluation of a paper run (``vdgns.callbacks.default_callbacks("paper")``): timed
@@ -543,6 +546,16 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
             if backward:
                 out.backward(grad)
 
+    def outputs(video: torch.Tensor, sparse: bool) -> list[torch.Tensor]:
+        layer(video, sparse)
+        with torch.no_grad():
+            out = first_layer(video, lin.weight, lin.bias, enc.pixel_offset, sparse)
+        return [out, lin.weight.grad.clone(), lin.bias.grad.clone()]
+
+    difference = 0.0  # the largest |sparse - dense| relative to the largest |dense|
+    for v in videos:
+        for s, d in zip(outputs(v, True), outputs(v, False)):
+            difference = max(difference, float((s - d).abs().max() / d.abs().max()))
     times: dict[str, list[float]] = {
         k: [] for k in ("dense", "sparse", "dense_forward", "sparse_forward")
     }
@@ -583,6 +596,7 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
         "density_threshold": SPARSE_MAX_DENSITY,
         "sparse_batches": sum(p.sparse for p in plans),
         "batches": len(plans),
+        "max_relative_difference": difference,
     }
     out.update({f"{k}_s": float(np.median(v)) for k, v in times.items()})
     out.update({f"step_{k}_s": float(np.median(v)) for k, v in steps.items()})
@@ -600,7 +614,8 @@ def format_video_first_layer(v: dict) -> list[str]:
         f"{v['video_frames']} frames (real batches; dense, sparse, baseline interleaved)",
         f"    density of the frame differences (changed 8-byte words): median "
         f"{v['density_median']:.4f} ({lo:.4f}-{hi:.4f}); sparse taken in {v['sparse_batches']}/"
-        f"{v['batches']} batches (dense above {v['density_threshold']})",
+        f"{v['batches']} batches (dense above {v['density_threshold']}); sparse - dense, output "
+        f"and gradients: at most {v['max_relative_difference']:.1e} of the largest value",
         f"    forward + backward: dense {1e3 * v['dense_s']:.1f} ms, sparse "
         f"{1e3 * v['sparse_s']:.1f} ms ({v['speedup']:.1f}x); forward alone: dense "
         f"{1e3 * v['dense_forward_s']:.1f} ms, sparse {1e3 * v['sparse_forward_s']:.1f} ms",
