@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 __all__ = ["SPARSE_MAX_DENSITY", "FramePlan", "first_layer", "plan_frames"]
 
@@ -164,6 +165,7 @@ class _SparseFirstLayer(torch.autograd.Function):
         return out.view(batch * frames, hidden)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad):  # noqa: D102
         first, frame, col, values = ctx.saved_tensors
         batch, frames, k_w, per = ctx.sizes
