@@ -23,7 +23,7 @@ Differences are found on 8-byte words (8 values of a ``uint8`` frame, 2 of a ``f
 one): a word that differs contributes all its values, zeros included. :func:`plan_frames`
 measures the density (the fraction of words that differ from the previous frame) per batch;
 above :data:`SPARSE_MAX_DENSITY` (a moving camera, a noisy clip), off the CPU, or where the video
-needs a gradient, the dense product is used.
+needs a gradient, the dense product is used. The sparse backward is once differentiable.
 """
 
 from __future__ import annotations
