@@ -508,3 +508,25 @@ def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
     again.load_state_dict(torch.load(path)["state_dict"])
     assert torch.equal(again.encoding_norm.running_var, model.encoding_norm.running_var)
     assert not any("encoding_norm" in k for k in VDGNS().state_dict())
+
+
+def test_a_model_pickled_before_the_newer_options_still_runs(dm):
+    """An MLflow model is a pickle of the module: one logged before ``material_balance``,
+    ``encoding_norm`` and the sparse first layer existed has none of their hyperparameters or
+    attributes, and must still encode, predict and evaluate (the defaults apply)."""
+    import pickle
+
+    from vdgns.modules import VideoEncoderConfig
+
+    for ve in (VideoEncoderConfig(), VideoEncoderConfig(inputs="motion", pool=4)):
+        model = VDGNS(video_encoder=ve)
+        model.set_stats(dm.stats)
+        for key in ("material_balance", "encoding_norm"):
+            del model.hparams[key]
+        del model.video_encoder._sparse_first_layer
+        old = pickle.loads(pickle.dumps(model))
+        raw = next(iter(dm.val_dataloader()))
+        batch = dm.make_batch(raw, stats=old.stats)
+        with torch.no_grad():
+            loss, mse = old.model_step(batch)
+        assert torch.isfinite(loss) and mse.shape == (batch.num_states,)

@@ -181,9 +181,11 @@ class Simulator(L.LightningModule):
     def setup(self, stage: str) -> None:
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is not None and not bool(self.stats_ready):
-            if self.hparams.material_balance:
+            if self.hparams.get("material_balance", 0.0):
                 self.material_weight.copy_(
-                    material_weights(*dm.material_target_scale(), self.hparams.material_balance)
+                    material_weights(
+                        *dm.material_target_scale(), self.hparams.get("material_balance", 0.0)
+                    )
                 )
             self.set_stats(dm.stats)
         if dm is not None and dm.hparams.history != self.hparams.history:
@@ -215,7 +217,7 @@ class Simulator(L.LightningModule):
             sq = (pred - stats.normalise_acc(target)).pow(2)
         else:
             sq = (stats.denormalise_acc(pred) - target).pow(2)
-        if self.hparams.material_balance:
+        if self.hparams.get("material_balance", 0.0):
             sq = sq * self.material_weight[batch.material[batch.graph.batch]].unsqueeze(1)
         loss = sq.mean()
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
@@ -333,7 +335,7 @@ class VDGNS(Simulator):
     def encode_video(self, video: Tensor, lengths: Tensor | None = None) -> Tensor:
         """(B, P) physical encodings of (B, F, 64, 64, 3) uint8 videos."""
         p = self.video_encoder(video, lengths=lengths)
-        if self.hparams.encoding_norm:
+        if self.hparams.get("encoding_norm", False):
             norm = self.encoding_norm
             if self.training and p.shape[0] > 1:
                 return norm(p)

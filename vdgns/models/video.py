@@ -129,7 +129,14 @@ class VideoEncoder(nn.Module):
         #: Table 2's first layer on full frames: ``None`` chooses the sparse or the dense
         #: product by the density of the frame differences, ``True``/``False`` forces one.
         self._sparse_first_layer: bool | None = None
-        self._full_frames = inputs == "frames" and pool == 1 and not len(self.conv)
+
+    @property
+    def _full_frames(self) -> bool:
+        """Whether the first layer sees the whole flattened frames (Table 2's layer).
+
+        Computed from the configuration rather than stored, so that an encoder unpickled from
+        an MLflow model logged by an earlier version of this class has it too."""
+        return self.inputs == "frames" and self.pool == 1 and not len(self.conv)
 
     def reset_parameters(self) -> None:
         """Re-draw every weight with PyTorch's default initialisation."""
@@ -162,7 +169,7 @@ class VideoEncoder(nn.Module):
                 first.weight,
                 first.bias,
                 self.pixel_offset,
-                self._sparse_first_layer,
+                getattr(self, "_sparse_first_layer", None),
             )
             encoded = self.frame_encoder.layers[1:](hidden)  # (B * F, 192)
         else:
