@@ -89,8 +89,10 @@ def test_sigkill_and_resume_same_run(tiny_data, tmp_path):
     (run,) = client.search_runs([client.get_experiment_by_name("vdgns").experiment_id])
     assert run.info.status == "RUNNING"  # killed: never finalised
     before = {m.step for m in client.get_metric_history(run.info.run_id, "train/loss")}
-    # a checkpoint at global_step n follows batches 0 .. n-1, whose losses are logged at steps 0 .. n-1
-    assert before and max(before) >= killed_at - 1
+    # a checkpoint at global_step n follows batches 0 .. n-1, whose losses are logged at steps
+    # 0 .. n-1; Lightning logs a batch's metrics after its on_train_batch_end hooks, where the
+    # checkpoint is written, so a kill in between loses that one point (step n - 1), no other
+    assert before and max(before) >= killed_at - 2
 
     out = run_fit(cmd + ["--resume", "last"], tmp_path)
     runs = client.search_runs([run.info.experiment_id])
@@ -99,7 +101,8 @@ def test_sigkill_and_resume_same_run(tiny_data, tmp_path):
     history = client.get_metric_history(run.info.run_id, "train/loss")
     steps = [m.step for m in history]
     assert len(steps) == len(set(steps)), "metric points duplicated by the resume"
-    assert sorted(steps) == list(range(min(steps), 36)), "metric points lost"  # 3 epochs x 12 steps
+    missing = set(range(min(steps), 36)) - set(steps)  # 3 epochs x 12 steps
+    assert missing <= {killed_at - 1}, f"metric points lost: {sorted(missing)}"
     ckpt = torch.load(next(ckpts.glob("*/*/last.ckpt")), map_location="cpu", weights_only=False)
     assert ckpt["global_step"] == 36  # the step count continued
     assert run.info.run_id in out.stdout
