@@ -30,6 +30,19 @@ def dm(tiny_data):
     return dm
 
 
+def bare_trainer(max_steps: int, **kwargs) -> L.Trainer:
+    """A Trainer that only trains: no logger, checkpoints, validation or progress output."""
+    return L.Trainer(
+        max_steps=max_steps,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        enable_model_summary=False,
+        **kwargs,
+    )
+
+
 def batches(dm, loader, n):
     out = []
     for i, raw in enumerate(loader):
@@ -409,15 +422,7 @@ def test_training_lowers_the_loss(tiny_data, tmp_path):
         def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
             losses.append(float(outputs["loss"]))
 
-    trainer = L.Trainer(
-        max_steps=240,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        limit_val_batches=0,
-        callbacks=[Record()],
-        enable_model_summary=False,
-    )
+    trainer = bare_trainer(240, callbacks=[Record()])
     trainer.fit(model, datamodule=dm)
     first, last = np.mean(losses[:30]), np.mean(losses[-30:])
     assert last < 0.7 * first, f"loss {first:.3f} -> {last:.3f}"  # measured 1.55 -> 0.84
@@ -445,14 +450,7 @@ def test_material_balance_weights_each_material_by_its_scale(tiny_data, tmp_path
     assert count.tolist() == (np.bincount(ds.material_index, minlength=4) * len(ds.frames)).tolist()
 
     model = Baseline(lr=1e-3, material_balance=1.0)
-    trainer = L.Trainer(
-        max_steps=2,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        limit_val_batches=0,
-        enable_model_summary=False,
-    )
+    trainer = bare_trainer(2)
     trainer.fit(model, datamodule=dm)
     w = model.material_weight.double()
     np.testing.assert_allclose((w * count).sum() / count.sum(), 1.0, rtol=1e-6)
