@@ -181,17 +181,19 @@ class Simulator(L.LightningModule):
     def setup(self, stage: str) -> None:
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is not None and not bool(self.stats_ready):
-            if self.hparams.get("material_balance", 0.0):
-                self.material_weight.copy_(
-                    material_weights(
-                        *dm.material_target_scale(), self.hparams.get("material_balance", 0.0)
-                    )
-                )
+            if self.material_balance:
+                scale, count = dm.material_target_scale()
+                self.material_weight.copy_(material_weights(scale, count, self.material_balance))
             self.set_stats(dm.stats)
         if dm is not None and dm.hparams.history != self.hparams.history:
             raise ValueError(
                 f"model.history={self.hparams.history} but data.history={dm.hparams.history}: set both to the same C"
             )
+
+    @property
+    def material_balance(self) -> float:
+        """``material_balance`` (0 for a model pickled before the option existed)."""
+        return float(self.hparams.get("material_balance", 0.0))
 
     # ------------------------------------------------------------------ the model
     def physical_encoding(self, batch) -> Tensor:
@@ -217,7 +219,7 @@ class Simulator(L.LightningModule):
             sq = (pred - stats.normalise_acc(target)).pow(2)
         else:
             sq = (stats.denormalise_acc(pred) - target).pow(2)
-        if self.hparams.get("material_balance", 0.0):
+        if self.material_balance:
             sq = sq * self.material_weight[batch.material[batch.graph.batch]].unsqueeze(1)
         loss = sq.mean()
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
