@@ -15,6 +15,8 @@ model:
     pool: 1
     conv_channels: []
   encoder_lr: null
+  encoding_norm: false        # P as the encoder's tanh gives it
+  material_balance: 0.0       # the pooled MSE
 data:
   appearance:
     kind: stored
