@@ -148,13 +148,20 @@ def trained_briefly(cls, dm, steps: int = 8):
 
     L.seed_everything(0)
     model = cls(lr=1e-3)
-    trainer = L.Trainer(
-        max_steps=steps,
+    bare_trainer(steps).fit(model, datamodule=dm)
+    return model
+
+
+def bare_trainer(max_steps: int, **kwargs):
+    """A Trainer that only trains: no logger, checkpoints, validation or progress output."""
+    import lightning as L
+
+    return L.Trainer(
+        max_steps=max_steps,
         logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
         enable_model_summary=False,
         limit_val_batches=0,
+        **kwargs,
     )
-    trainer.fit(model, datamodule=dm)
-    return model

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import fit_run
+from tests.conftest import bare_trainer, fit_run
 from vdgns import fit
 from vdgns.data import DataError, PairedSampler, VideoStateDataModule, collate
 from vdgns.features import NoiseConfig, build_graph
@@ -28,19 +28,6 @@ def dm(tiny_data):
     dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
     dm.setup("fit")
     return dm
-
-
-def bare_trainer(max_steps: int, **kwargs) -> L.Trainer:
-    """A Trainer that only trains: no logger, checkpoints, validation or progress output."""
-    return L.Trainer(
-        max_steps=max_steps,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        limit_val_batches=0,
-        enable_model_summary=False,
-        **kwargs,
-    )
 
 
 def batches(dm, loader, n):
