@@ -293,6 +293,25 @@ def test_data_errors(tmp_path, tiny_data):
     dm = VideoStateDataModule(root=str(tiny_data), first_frame=399)
     with pytest.raises(DataError, match="too few for first_frame=399"):
         dm.setup("fit")
+    with pytest.raises(DataError, match="data.train_first_frame=-1"):
+        VideoStateDataModule(root=str(tiny_data), train_first_frame=-1)
+
+
+def test_train_first_frame_adds_early_training_states_only(tiny_data):
+    """data.train_first_frame lowers the first frame of the training states (the fall and the
+    impacts); validation and test keep data.first_frame, so the evaluation stays the paper's."""
+    paper = VideoStateDataModule(root=str(tiny_data), verify=False)
+    early = VideoStateDataModule(root=str(tiny_data), train_first_frame=0, verify=False)
+    c = early.hparams.history
+    assert early.dataset("train").frames[0] == c
+    assert paper.dataset("train").frames[0] == paper.hparams.first_frame + c
+    assert np.array_equal(early.dataset("test").frames, paper.dataset("test").frames)
+    assert np.array_equal(early.dataset("val", 10).frames, paper.dataset("val", 10).frames)
+    early_scale, early_n = early.material_target_scale()
+    paper_scale, paper_n = paper.material_target_scale()
+    assert (early_n > paper_n).all()
+    # the impacts are larger accelerations than the settling after the first second
+    assert (early_scale > paper_scale).all()
 
 
 # ------------------------------------------------------------------------------ fit end to end

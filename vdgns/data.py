@@ -303,7 +303,11 @@ class VideoStateDataModule(L.LightningDataModule):
         batch_size: states per batch, per device (DDP multiplies it by the number of devices).
         history: C past velocities (3 in the paper).
         radius: connectivity radius R; ``None`` takes the data set's (0.12).
-        first_frame: frames before it are excluded (the first second).
+        first_frame: frames before it are excluded (the first second) from validation, test and
+            every evaluation.
+        train_first_frame: frames before it are excluded from the training states; ``None`` takes
+            ``first_frame`` (the paper). A lower value also trains on the first second: the fall
+            and the impacts, where the materials differ most.
         video_frames: frames of each video fed to the encoder (``None``: all 80, 4 s at 20 fps).
         pairing: ``"other"`` (a video of another trajectory of the same material, the authors') or
             ``"any"`` (the state's own trajectory allowed).
@@ -326,6 +330,7 @@ class VideoStateDataModule(L.LightningDataModule):
         history: int = 3,
         radius: float | None = None,
         first_frame: int = 100,
+        train_first_frame: int | None = None,
         video_frames: int | None = None,
         pairing: str = "other",
         noise: NoiseConfig = NoiseConfig(),  # noqa: B008 - a frozen-by-convention default
@@ -341,6 +346,11 @@ class VideoStateDataModule(L.LightningDataModule):
             raise DataError(f"data.pairing={pairing!r}: choose one of {PAIRINGS}")
         if batch_size < 1:
             raise DataError(f"data.batch_size={batch_size}: must be at least 1")
+        if train_first_frame is not None and train_first_frame < 0:
+            raise DataError(
+                f"data.train_first_frame={train_first_frame}: must be a frame index (0 or more), "
+                f"or null to train from data.first_frame"
+            )
         self.save_hyperparameters(logger=False)  # the entry point logs the whole config
         self.root = resolve_root(root)
         self.noise = noise if isinstance(noise, NoiseConfig) else NoiseConfig(**noise)
@@ -378,10 +388,13 @@ class VideoStateDataModule(L.LightningDataModule):
                     f"{schema.REGENERATE}"
                 )
             h = self.hparams
+            first = h.first_frame
+            if split == "train" and h.get("train_first_frame") is not None:
+                first = h.train_first_frame
             self.datasets[key] = StateDataset(
                 path,
                 h.history,
-                h.first_frame,
+                first,
                 h.video_frames,
                 h.pairing,
                 state_stride,

@@ -69,7 +69,8 @@ data:
   batch_size: 8               # states per batch and per device (the paper's 8)
   history: 3                  # C past velocities
   radius: null                # R: null = the data set's default_connectivity_radius (0.12)
-  first_frame: 100            # the first second is excluded
+  first_frame: 100            # the first second is excluded from validation, test, evaluation
+  train_first_frame: null     # null = first_frame (the paper); 0 also trains on the fall and impacts
   video_frames: null          # null = the whole video (80 frames, 4 s at 20 fps)
   pairing: other              # a video of another trajectory of the same material
   noise:
