@@ -69,15 +69,15 @@ format: install ## ruff format and autofix
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-bench: install ## time graphs, training vs the matmul floor, rollouts (vdgns.bench ARGS), then bench-data
-	$(BIN)/python -m vdgns.bench $(ARGS)
-	$(BIN)/python -m data_gen.bench $(filter --quick,$(ARGS))
+bench: install ## time graphs, training vs the matmul floor, rollouts (benchmarks.learner ARGS), then bench-data
+	$(BIN)/python -m benchmarks.learner $(ARGS)
+	$(BIN)/python -m benchmarks.generation $(filter --quick,$(ARGS))
 
 bench-data: install ## time the paper data set end to end against one trajectory per launch
-	$(BIN)/python -m data_gen.bench $(ARGS)
+	$(BIN)/python -m benchmarks.generation $(ARGS)
 
 bench-gpu: install ## on a CUDA machine: GPU training/rollout speed beside the CPU, Taichi on CUDA
-	$(BIN)/python -m vdgns.bench_gpu $(ARGS)
+	$(BIN)/python -m benchmarks.gpu $(ARGS)
 
 clean: ## remove caches (never data/, mlflow.db or checkpoints)
 	rm -rf .pytest_cache .ruff_cache build *.egg-info

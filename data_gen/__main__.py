@@ -20,7 +20,7 @@ import sys
 
 from data_gen.config import ConfigError, apply_overrides, available_presets, load_preset
 from data_gen.generate import GenerationError, generate, merge, summary_text
-from vdgns.schema import SchemaError
+from vdgns.data.schema import SchemaError
 
 
 def parse_shard(text: str) -> tuple[int, int]:

@@ -11,7 +11,7 @@ One writer per folder: a run (and ``--merge``) holds an exclusive ``flock`` on `
 its whole length, shards of one job array share it, and every chunk is made under a lock of its
 own, so two shards never write the same part. The OS releases the locks when a process dies, so
 a killed run never leaves a stale one. A trajectory that cannot be a simulation (see
-:func:`vdgns.schema.check_positions`) is never written.
+:func:`vdgns.data.schema.check_positions`) is never written.
 """
 
 from __future__ import annotations
@@ -32,10 +32,10 @@ import h5py
 import numpy as np
 
 from data_gen.config import ADDED_KEYS, identity
-from vdgns import schema
-from vdgns.schema import file_sha256
-from vdgns.stats import dataset_statistics
-from vdgns.version import code_version
+from vdgns.data import schema
+from vdgns.data.schema import file_sha256
+from vdgns.data.statistics import dataset_statistics
+from vdgns.tracking.version import code_version
 
 PARTS = ".parts"
 PART_FORMAT = "vdgns-part"

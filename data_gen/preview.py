@@ -25,8 +25,8 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from vdgns.plots import save_gif
-from vdgns.schema import SchemaError, Trajectory, read_trajectory, validate
+from vdgns.data.schema import SchemaError, Trajectory, read_trajectory, validate
+from vdgns.evaluation.plots import save_gif
 
 #: Seconds between simulation frames.
 FRAME_DT = 0.01

@@ -40,11 +40,11 @@ FAKE_MSE = {
 EVALUATION = """
 trainer:
   callbacks:
-    - class_path: vdgns.callbacks.OneStepMSE
+    - class_path: vdgns.evaluation.callbacks.OneStepMSE
       init_args: {state_stride: 60}
-    - class_path: vdgns.callbacks.Rollout
+    - class_path: vdgns.evaluation.callbacks.Rollout
       init_args: {steps: 4, max_trajectories: 4, n_animations: 1, gif_stride: 2}
-    - class_path: vdgns.callbacks.Figure1
+    - class_path: vdgns.evaluation.callbacks.Figure1
 """
 
 

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from data_gen.render import BACKGROUND_DIR
-from vdgns.appearance import AppearanceConfig
-from vdgns.data import DataError, PairedSampler, StateDataset, VideoStateDataModule
-from vdgns.schema import split_path
+from vdgns.data.appearance import AppearanceConfig
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import DataError, PairedSampler, StateDataset
+from vdgns.data.schema import split_path
 
 RANDOM = {"kind": "random"}
 

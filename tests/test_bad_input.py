@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import REPO
-from vdgns.data import DataError, VideoStateDataModule
-from vdgns.schema import SchemaError, validate
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import DataError
+from vdgns.data.schema import SchemaError, validate
 
 
 @pytest.fixture

@@ -13,21 +13,22 @@ import numpy as np
 import pytest
 import yaml
 
-from vdgns import callbacks, evaluate, fit
-from vdgns.data import DataError
-from vdgns.schema import MATERIALS
+from vdgns import evaluate, fit
+from vdgns.data.dataset import DataError
+from vdgns.data.schema import MATERIALS
+from vdgns.evaluation import callbacks
 from vdgns.tracking import TrackingError
 
 # Sizes for seconds: the tiny preset's callbacks, smaller still. Figure1 comes first on purpose
 # (it must evaluate the others itself), and OneStepMSE also runs after every validation.
 FAST = [
-    {"class_path": "vdgns.callbacks.Figure1"},
+    {"class_path": "vdgns.evaluation.callbacks.Figure1"},
     {
-        "class_path": "vdgns.callbacks.OneStepMSE",
+        "class_path": "vdgns.evaluation.callbacks.OneStepMSE",
         "init_args": {"state_stride": 60, "every_n_epochs": 1},
     },
     {
-        "class_path": "vdgns.callbacks.Rollout",
+        "class_path": "vdgns.evaluation.callbacks.Rollout",
         "init_args": {
             "steps": 10,
             "max_trajectories": 4,
@@ -37,17 +38,29 @@ FAST = [
         },
     },
     {
-        "class_path": "vdgns.callbacks.NoiseRobustness",
+        "class_path": "vdgns.evaluation.callbacks.NoiseRobustness",
         "init_args": {"levels": [0.0, 0.5, 2.0], "state_stride": 100},
     },
-    {"class_path": "vdgns.callbacks.LatentSpace", "init_args": {"grid_size": 20}},
-    {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [5, 20, 80]}},
+    {"class_path": "vdgns.evaluation.callbacks.LatentSpace", "init_args": {"grid_size": 20}},
+    {"class_path": "vdgns.evaluation.callbacks.Silhouette", "init_args": {"lengths": [5, 20, 80]}},
     # the same two on the training videos: logged beside the test ones, not in their place
-    {"class_path": "vdgns.callbacks.LatentSpace", "init_args": {"grid_size": 20, "split": "train"}},
-    {"class_path": "vdgns.callbacks.Silhouette", "init_args": {"lengths": [80], "split": "train"}},
-    {"class_path": "vdgns.callbacks.Linearity", "init_args": {"n_interp": 3, "n_states": 1}},
-    {"class_path": "vdgns.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
-    {"class_path": "vdgns.callbacks.EncodingProbe", "init_args": {"k": 3, "every_n_epochs": 1}},
+    {
+        "class_path": "vdgns.evaluation.callbacks.LatentSpace",
+        "init_args": {"grid_size": 20, "split": "train"},
+    },
+    {
+        "class_path": "vdgns.evaluation.callbacks.Silhouette",
+        "init_args": {"lengths": [80], "split": "train"},
+    },
+    {
+        "class_path": "vdgns.evaluation.callbacks.Linearity",
+        "init_args": {"n_interp": 3, "n_states": 1},
+    },
+    {"class_path": "vdgns.evaluation.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
+    {
+        "class_path": "vdgns.evaluation.callbacks.EncodingProbe",
+        "init_args": {"k": 3, "every_n_epochs": 1},
+    },
 ]
 FIGURES = ["noise", "rollout", "latent", "silhouette", "linearity", "friction", "figure1"]
 FIGURES += ["friction_pc1"]
@@ -186,7 +199,7 @@ def test_fit_logs_every_result(model, store, tmp_path):
 def test_encoding_probe_logs_what_the_encodings_give(store, tmp_path):
     """The logged probe is the metric function on the run's own train and test encodings (the
     latent JSONs of the same evaluation), and the sweep's rank correlation likewise."""
-    from vdgns import metrics as M
+    from vdgns.evaluation import metrics as M
 
     client = mlflow.MlflowClient(tracking_uri=store["uri"])
     run_id = store["runs"]["vdgns"]
@@ -328,8 +341,8 @@ def test_a_failing_result_does_not_stop_the_others(tiny_data):
     """Without a logger the results are kept on the callbacks; one that fails only warns."""
     import lightning as L
 
-    from vdgns.data import VideoStateDataModule
-    from vdgns.modules import VDGNS
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.models.simulator import VDGNS
 
     broken = callbacks.Silhouette(lengths=[1000])  # longer than the 80-frame videos
     table = callbacks.OneStepMSE(state_stride=100)

@@ -19,7 +19,7 @@ from data_gen.__main__ import main as data_main
 from data_gen.config import ConfigError, apply_overrides, load_preset
 from data_gen.generate import GenerationError, generate, merge, plan
 from tests.conftest import REPO, tiny_config
-from vdgns import schema
+from vdgns.data import schema
 
 
 def positions(root: Path, split: str) -> dict[str, np.ndarray]:
@@ -200,7 +200,8 @@ def _sha(path: Path) -> str:
 def test_val_split_added_to_a_folder_made_before_it(tmp_path):
     """A folder made before the presets had ``val`` (and ``solver.wall_friction``): the data
     module names the fix, and ``make data`` adds val.h5 leaving the other files byte for byte."""
-    from vdgns.data import DataError, VideoStateDataModule
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.data.dataset import DataError
 
     out = tmp_path / "old"
     small = ["splits.train.per_material=1", "splits.test.per_material=1", "splits.sweep.n_angles=1"]

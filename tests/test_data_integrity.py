@@ -31,8 +31,9 @@ from data_gen.generate import (
     part_path,
 )
 from tests.conftest import REPO, tiny_config
-from vdgns import schema
-from vdgns.data import DataError, VideoStateDataModule
+from vdgns.data import schema
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import DataError
 
 SPLIT_FILES = ("train.h5", "val.h5", "test.h5", "sweep.h5")
 

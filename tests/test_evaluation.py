@@ -1,4 +1,4 @@
-"""vdgns.evaluation on the real tiny data set with VDGNS and baseline models trained a few steps:
+"""vdgns.evaluation.studies on the real tiny data set with VDGNS and baseline models trained a few steps:
 shapes and keys of every result, batching against one-state graphs, rollouts against a
 hand-made first step, divergence counted, the linearity matrix, the noise study."""
 
@@ -11,12 +11,13 @@ import pytest
 import torch
 
 from tests.conftest import trained_briefly
-from vdgns import evaluation, metrics
-from vdgns.data import VideoStateDataModule, collate
-from vdgns.features import build_graph
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import collate
+from vdgns.data.features import build_graph
+from vdgns.data.schema import MATERIALS
+from vdgns.evaluation import metrics, studies
 from vdgns.models import semi_implicit_euler
-from vdgns.modules import VDGNS, Baseline
-from vdgns.schema import MATERIALS
+from vdgns.models.simulator import VDGNS, Baseline
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def models(dm) -> dict:
 @pytest.mark.parametrize("name", ["vdgns", "baseline"])
 def test_one_step_shapes_and_table(name, models, dm):
     model = models[name]
-    res = evaluation.one_step(model, dm, state_stride=40)
+    res = studies.one_step(model, dm, state_stride=40)
     ds = dm.dataset("test", 40)
     assert res.mse.shape == (len(ds),) and np.isfinite(res.mse).all() and (res.mse > 0).all()
     assert set(res.material.tolist()) == set(range(4))
@@ -56,7 +57,7 @@ def test_one_step_shapes_and_table(name, models, dm):
     else:
         assert res.encodings is None and "encoding_variance" not in table["water"]
     # the same seed pairs the same videos; the model is left in training mode as it was
-    again = evaluation.one_step(model, dm, state_stride=40)
+    again = studies.one_step(model, dm, state_stride=40)
     np.testing.assert_array_equal(again.video_trajectory, res.video_trajectory)
     np.testing.assert_allclose(again.mse, res.mse, rtol=1e-6)
     assert model.training
@@ -66,7 +67,7 @@ def test_one_step_shapes_and_table(name, models, dm):
 def test_batched_one_step_equals_the_training_step_of_each_state(name, models, dm):
     """Many states in one graph give each state's MSE as the module computes it alone."""
     model = models[name]
-    res = evaluation.one_step(model, dm, state_stride=40)
+    res = studies.one_step(model, dm, state_stride=40)
     ds = dm.dataset("test", 40)
     model.eval()
     for i in (0, len(ds) // 2, len(ds) - 1):
@@ -80,7 +81,7 @@ def test_batched_one_step_equals_the_training_step_of_each_state(name, models, d
 
 def test_noise_robustness(models, dm):
     model = models["vdgns"]
-    res = evaluation.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
+    res = studies.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
     assert res.levels == [0.0, 1.0, 2.0]  # level 0 added
     assert list(res.increase) == list(MATERIALS)
     for m in MATERIALS:
@@ -92,10 +93,10 @@ def test_noise_robustness(models, dm):
         assert res.increase_ci[m][0] == pytest.approx([0.0, 0.0], abs=1e-9)
         lo, hi = res.increase_ci[m][2]
         assert lo <= res.increase[m][2] + 1e-9 and res.increase[m][2] - 1e-9 <= hi
-    clean = evaluation.one_step(model, dm, state_stride=80).table()
+    clean = studies.one_step(model, dm, state_stride=80).table()
     for m in MATERIALS:
         assert res.mse[m][0] == pytest.approx(clean[m]["mean"], rel=1e-6)
-    again = evaluation.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
+    again = studies.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)
     for m in MATERIALS:  # seeded
         assert again.mse[m] == pytest.approx(res.mse[m], rel=1e-9)
 
@@ -103,7 +104,7 @@ def test_noise_robustness(models, dm):
 @pytest.mark.parametrize("name", ["vdgns", "baseline"])
 def test_rollouts(name, models, dm):
     model = models[name]
-    res = evaluation.rollouts(model, dm, steps=12, frame_stride=5, keep=8)
+    res = studies.rollouts(model, dm, steps=12, frame_stride=5, keep=8)
     ds = dm.dataset("test")
     assert res.curves.shape == (ds.n_traj, 4)  # frames 0, 5, 10 and the last (11)
     np.testing.assert_allclose(res.time, [1.01, 1.06, 1.11, 1.12])
@@ -138,7 +139,7 @@ def test_rollouts(name, models, dm):
 
 
 def test_steps_are_cut_to_the_data(models, dm):
-    res = evaluation.rollouts(models["baseline"], dm, start=390, steps=300, frame_stride=100)
+    res = studies.rollouts(models["baseline"], dm, start=390, steps=300, frame_stride=100)
     assert res.steps == 9 and res.time[-1] == pytest.approx(3.99)
 
 
@@ -146,33 +147,33 @@ def test_diverged_rollouts_are_counted_not_averaged(models, dm):
     wild = copy.deepcopy(models["baseline"])
     wild.acc_std.mul_(1e4)  # accelerations 1e4 times too large: particles fly out of the box
     # (without the walls in the integrator, which would keep every particle in the box)
-    res = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, escape=0.5, walls=False)
+    res = studies.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, escape=0.5, walls=False)
     assert res.diverged.all()
     assert not np.isfinite(res.curves).all(axis=1).any()
     for s in res.summary.values():
         assert s["count"] == 0 and s["n_diverged"] == 2 and np.isnan(s["mean"]).all()
     # by default (as the paper) a rollout that drifts out of the box is still averaged
-    drift = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, walls=False)
+    drift = studies.rollouts(wild, dm, steps=20, frame_stride=5, keep=1, walls=False)
     assert not drift.diverged.any() and np.isfinite(drift.curves).all()
     assert drift.curves[:, -1].min() > 1.0  # far out of the unit box, and it shows
     assert sum(s["count"] for s in drift.summary.values()) == drift.curves.shape[0]
     # a finite rollout above max_error counts as diverged too
-    calm = evaluation.rollouts(models["baseline"], dm, steps=20, frame_stride=5, max_error=0.0)
+    calm = studies.rollouts(models["baseline"], dm, steps=20, frame_stride=5, max_error=0.0)
     assert sum(s["n_diverged"] for s in calm.summary.values()) == calm.curves.shape[0]
 
 
 def test_latent_space(models, dm):
-    res = evaluation.latent_space(models["vdgns"], dm, grid_size=30)
+    res = studies.latent_space(models["vdgns"], dm, grid_size=30)
     assert res.encodings.shape == (8, 4) and res.points_2d.shape == (8, 2)
     assert list(res.levels) == list(MATERIALS) == list(res.encoding_variance)
     np.testing.assert_allclose(res.pca.transform(res.encodings), res.points_2d)
     with pytest.raises(ValueError, match="needs a VDGNS model"):
-        evaluation.latent_space(models["baseline"], dm)
+        studies.latent_space(models["baseline"], dm)
 
 
 def test_silhouette_vs_length(models, dm):
     model = models["vdgns"]
-    res = evaluation.silhouette_vs_length(model, dm, lengths=(5, 20, 80, 200))
+    res = studies.silhouette_vs_length(model, dm, lengths=(5, 20, 80, 200))
     assert list(res.scores) == [5, 20, 80]  # 200 frames is longer than the videos
     assert all(-1 <= v <= 1 for v in res.scores.values()) and res.fps == 20
     # a cut video encodes as the whole one read up to that frame (the encoder is causal)
@@ -187,7 +188,7 @@ def test_silhouette_vs_length(models, dm):
 
 
 def test_linearity(models, dm):
-    res = evaluation.linearity(models["vdgns"], dm, n_interp=4, n_states=2)
+    res = studies.linearity(models["vdgns"], dm, n_interp=4, n_states=2)
     assert res.materials == list(MATERIALS) and res.r2.shape == (4, 4)
     np.testing.assert_array_equal(np.diag(res.r2), 1.0)
     np.testing.assert_allclose(res.r2, res.r2.T)
@@ -204,7 +205,7 @@ def test_linearity(models, dm):
 @pytest.mark.parametrize("name", ["vdgns", "baseline"])
 def test_friction_sweep(name, models, dm):
     model = models[name]
-    res = evaluation.friction_sweep(model, dm, state_stride=30)
+    res = studies.friction_sweep(model, dm, state_stride=30)
     ds = dm.dataset("sweep", 30)
     np.testing.assert_allclose(res.angles, np.unique(ds.friction_angle))
     assert res.count.sum() == len(ds) and res.mean.shape == res.std.shape == (3,)
@@ -214,5 +215,5 @@ def test_friction_sweep(name, models, dm):
         assert res.reference_points.shape == (8, 2)
     else:  # the sand one-hot at every angle: the one-step MSE of the sweep split itself
         assert res.encodings is None
-        plain = evaluation.one_step(model, dm, split="sweep", state_stride=30)
+        plain = studies.one_step(model, dm, split="sweep", state_stride=30)
         np.testing.assert_allclose(res.mse, plain.mse, rtol=1e-6)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from vdgns import metrics as M
+from vdgns.evaluation import metrics as M
 
 # --------------------------------------------------------------------------- Wasserstein
 

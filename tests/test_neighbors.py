@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vdgns.neighbors import METHODS, radius_graph
+from vdgns.data.neighbors import METHODS, radius_graph
 
 FAST = ["kdtree", "cells", "auto"]
 
@@ -115,7 +115,7 @@ def test_near_boundary_pairs_agree(method: str) -> None:
 
 
 def test_cells_chunking_gives_same_edges() -> None:
-    from vdgns.neighbors import _cells
+    from vdgns.data.neighbors import _cells
 
     gen = torch.Generator().manual_seed(3)
     pos = torch.rand(300, 2, generator=gen)

@@ -14,7 +14,7 @@ from nbclient import NotebookClient
 
 from tests.conftest import REPO
 from vdgns import compare
-from vdgns.plots import write_rollout_gif
+from vdgns.evaluation.plots import write_rollout_gif
 
 NOTEBOOKS = REPO / "notebooks"
 KERNEL = "vdgns-test"

@@ -10,9 +10,9 @@ from matplotlib.colors import to_hex
 from matplotlib.figure import Figure
 from PIL import Image
 
-from vdgns import metrics as M
-from vdgns import plots as P
-from vdgns.schema import MATERIALS
+from vdgns.data.schema import MATERIALS
+from vdgns.evaluation import metrics as M
+from vdgns.evaluation import plots as P
 
 RNG = np.random.default_rng(0)
 

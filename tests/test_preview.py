@@ -14,7 +14,7 @@ from PIL import Image
 
 from data_gen.preview import main, plot_trajectory, write_animation
 from data_gen.render import load_backgrounds, random_style, render_video
-from vdgns.schema import Trajectory, write_file_attrs, write_trajectory
+from vdgns.data.schema import Trajectory, write_file_attrs, write_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
 STRIDE = 5

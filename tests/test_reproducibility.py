@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import lightning as L
 
-from vdgns.data import VideoStateDataModule
-from vdgns.modules import VDGNS
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.models.simulator import VDGNS
 
 
 def losses(tiny_data, seed: int, steps: int = 100) -> list[float]:

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from tests.conftest import REPO
-from vdgns.checkpoint import AtomicCheckpointIO
 from vdgns.tracking import TrackingError, check_reachable
+from vdgns.tracking.checkpoint import AtomicCheckpointIO
 
 
 def fit_cmd(tiny_data: Path, tmp_path: Path, uri: str, *extra: str) -> list[str]:
@@ -114,7 +114,7 @@ def test_checkpoint_write_is_atomic(tmp_path):
     io.save_checkpoint({"global_step": 1, "w": torch.zeros(3)}, path)
     # a writer killed while saving a big checkpoint over it
     script = (
-        "import torch, sys; from vdgns.checkpoint import AtomicCheckpointIO;"
+        "import torch, sys; from vdgns.tracking.checkpoint import AtomicCheckpointIO;"
         f"AtomicCheckpointIO().save_checkpoint({{'global_step': 2, 'w': torch.zeros(100_000_000)}}, r'{path}')"
     )
     env = {**os.environ, "PYTHONPATH": str(REPO)}

@@ -13,11 +13,11 @@ import pytest
 import torch
 
 from tests.conftest import trained_briefly
-from vdgns import evaluation, metrics
-from vdgns.data import VideoStateDataModule
-from vdgns.features import NoiseConfig, Stats, velocities
-from vdgns.modules import Baseline
-from vdgns.rollout import advance_window, rollout, wall_boundary
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.features import NoiseConfig, Stats, velocities
+from vdgns.evaluation import metrics, studies
+from vdgns.models.rollout import advance_window, rollout, wall_boundary
+from vdgns.models.simulator import Baseline
 
 BOUNDS = torch.tensor([[0.0625, 0.9375], [0.0625, 0.9375]])
 
@@ -107,8 +107,8 @@ def test_walls_on_the_gns_path(baseline, dm):
     leave the box; with walls none is outside, at every frame, and the diagnostics say so."""
     wild = copy.deepcopy(baseline)
     wild.acc_std.mul_(1e4)
-    free = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=False)
-    walled = evaluation.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=True)
+    free = studies.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=False)
+    walled = studies.rollouts(wild, dm, steps=20, frame_stride=5, keep=8, walls=True)
     assert not free.walls and walled.walls
     assert free.outside[:, -1].max() > 0.5
     assert np.all(walled.outside == 0)
@@ -118,15 +118,15 @@ def test_walls_on_the_gns_path(baseline, dm):
     for a in walled.animations:
         assert ((a["pred"] >= lo) & (a["pred"] <= hi)).all()
     # the first step is the model's own where no particle reaches a wall
-    calm_free = evaluation.rollouts(baseline, dm, steps=3, keep=8, walls=False)
-    calm = evaluation.rollouts(baseline, dm, steps=3, keep=8, walls=True)
+    calm_free = studies.rollouts(baseline, dm, steps=3, keep=8, walls=False)
+    calm = studies.rollouts(baseline, dm, steps=3, keep=8, walls=True)
     for a, b in zip(calm_free.animations, calm.animations):
         inside = ((a["pred"][0] > lo) & (a["pred"][0] < hi)).all(1)
         np.testing.assert_array_equal(a["pred"][0][inside], b["pred"][0][inside])
 
 
 def test_rollout_diagnostics(baseline, dm):
-    res = evaluation.rollouts(baseline, dm, steps=12, frame_stride=5, keep=8, walls=False)
+    res = studies.rollouts(baseline, dm, steps=12, frame_stride=5, keep=8, walls=False)
     ds = dm.dataset("test")
     assert res.outside.shape == res.height_error.shape == res.curves.shape
     box = baseline.stats.bounds.numpy()
@@ -170,11 +170,11 @@ def test_graphs_use_the_models_statistics(baseline, tiny_data, dm):
     other = VideoStateDataModule(root=str(tiny_data), batch_size=8, noise=NoiseConfig(kind="none"))
     other.stats = _other_stats(dm.stats)
     assert not torch.equal(other.stats.vel_std, baseline.stats.vel_std)
-    a = evaluation.one_step(baseline, dm, state_stride=40)
-    b = evaluation.one_step(baseline, other, state_stride=40)
+    a = studies.one_step(baseline, dm, state_stride=40)
+    b = studies.one_step(baseline, other, state_stride=40)
     np.testing.assert_array_equal(a.mse, b.mse)
-    ra = evaluation.rollouts(baseline, dm, steps=5, keep=2)
-    rb = evaluation.rollouts(baseline, other, steps=5, keep=2)
+    ra = studies.rollouts(baseline, dm, steps=5, keep=2)
+    rb = studies.rollouts(baseline, other, steps=5, keep=2)
     np.testing.assert_array_equal(ra.curves, rb.curves)
     # training (and validation) batches: their normalised velocities are the model's z-scores
     model = copy.deepcopy(baseline).train()

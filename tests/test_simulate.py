@@ -202,7 +202,7 @@ def test_command_line_errors(runs, tmp_path, capsys, monkeypatch):
 
 def test_prints_the_material_the_video_is_nearest_to(runs, tmp_path, capsys):
     """P of the video against the P of the run's training videos: nearest mean, probabilities."""
-    from vdgns import metrics
+    from vdgns.evaluation import metrics
 
     sim = simulate.main(
         sim_args(runs, "vdgns", "--test-video", "5", "--disc", "0.5", "0.5", "0.15",

@@ -52,3 +52,21 @@ def test_prepare_store_names_an_unreachable_server() -> None:
 
     with pytest.raises(TrackingError, match="does not answer"):
         prepare_store("http://127.0.0.1:9")
+
+
+def test_modules_of_the_flat_layout_still_import_and_unpickle():
+    """Models pickled by MLflow and run configs made before the layout by role name the old
+    modules (``vdgns.features.Stats``, ``class_path: vdgns.callbacks.Rollout``): they resolve to
+    the moved modules themselves."""
+    import importlib
+    import pickle
+
+    from vdgns import MOVED
+    from vdgns.data.features import NoiseConfig
+
+    for old, new in MOVED.items():
+        assert importlib.import_module(old) is importlib.import_module(new), old
+    text = pickle.dumps(NoiseConfig(edge_std=0.1), protocol=0)
+    old_text = text.replace(b"vdgns.data.features", b"vdgns.features")
+    assert old_text != text
+    assert pickle.loads(old_text) == NoiseConfig(edge_std=0.1)

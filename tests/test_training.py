@@ -16,11 +16,12 @@ import torch
 
 from tests.conftest import bare_trainer, fit_run
 from vdgns import fit
-from vdgns.data import DataError, PairedSampler, VideoStateDataModule, collate
-from vdgns.features import NoiseConfig, build_graph
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import DataError, PairedSampler, collate
+from vdgns.data.features import NoiseConfig, build_graph
+from vdgns.data.statistics import edge_attributes_np
 from vdgns.models import semi_implicit_euler
-from vdgns.modules import VDGNS, Baseline
-from vdgns.stats import edge_attributes_np
+from vdgns.models.simulator import VDGNS, Baseline
 
 
 @pytest.fixture(scope="module")
@@ -520,7 +521,7 @@ def test_a_model_pickled_before_the_newer_options_still_runs(dm):
     attributes, and must still encode, predict and evaluate (the defaults apply)."""
     import pickle
 
-    from vdgns.modules import VideoEncoderConfig
+    from vdgns.models.simulator import VideoEncoderConfig
 
     for ve in (VideoEncoderConfig(), VideoEncoderConfig(inputs="motion", pool=4)):
         model = VDGNS(video_encoder=ve)

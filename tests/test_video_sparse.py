@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from vdgns.data import VideoStateDataModule
+from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.models import video_sparse
 from vdgns.models.video import VideoEncoder
 from vdgns.models.video_sparse import SPARSE_MAX_DENSITY, first_layer, plan_frames

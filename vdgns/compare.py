@@ -41,7 +41,7 @@ ROLLOUT = "evaluation/rollout.json"
 SCALE = 1e-8
 #: The two sides of a comparison: model tag -> label on tables and figures.
 LABELS = {"vdgns": "VDGNS", "baseline": "Baseline"}
-#: How well P tells the material of unseen videos (``vdgns.callbacks.EncodingProbe``,
+#: How well P tells the material of unseen videos (``vdgns.evaluation.callbacks.EncodingProbe``,
 #: ``FrictionSweep``): row label -> the run metric. The baseline has no P: n/a.
 ENCODING_ROWS = {
     "linear probe accuracy, test videos": "eval/encoding/linear_acc_test",
@@ -79,7 +79,7 @@ class Comparison:
 
     vdgns: Evaluation
     baseline: Evaluation
-    table: dict[str, dict[str, float]]  # :func:`vdgns.metrics.compare_tables`
+    table: dict[str, dict[str, float]]  # :func:`vdgns.evaluation.metrics.compare_tables`
     markdown: str
     dataset_hashes: tuple[str, str]
     run_id: str | None = None
@@ -209,7 +209,7 @@ def common_time(evaluations: Sequence[Evaluation]) -> np.ndarray | None:
 
 
 def rollout_panel(evaluations: Sequence[Evaluation]) -> dict[str, Any] | None:
-    """Arguments of :func:`vdgns.plots.plot_rollout_error` for several runs, or None.
+    """Arguments of :func:`vdgns.evaluation.plots.plot_rollout_error` for several runs, or None.
 
     ``{"summaries": {label: summary}, "time": (T,)}`` on the runs' common time axis, labelled
     "VDGNS" / "Baseline"; None when a run has no rollout curves.
@@ -230,14 +230,14 @@ def rollout_panel(evaluations: Sequence[Evaluation]) -> dict[str, Any] | None:
 
 def rollout_figure(a: Evaluation, b: Evaluation, band: str = "ci95"):
     """Both models' rollout error curves on one figure (paper Figure 1, top middle), or None."""
-    from vdgns.plots import plot_rollout_error
+    from vdgns.evaluation.plots import plot_rollout_error
 
     panel = rollout_panel([a, b])
     return None if panel is None else plot_rollout_error(**panel, band=band)
 
 
 def build_comparison(a: Evaluation, b: Evaluation, hashes: tuple[str, str]) -> Comparison:
-    from vdgns.metrics import compare_tables, comparison_to_markdown
+    from vdgns.evaluation.metrics import compare_tables, comparison_to_markdown
 
     table = compare_tables(a.one_step, b.one_step)
     if not table:
@@ -286,7 +286,7 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
     import mlflow
     from mlflow.entities import Metric
 
-    from vdgns.metrics import COMPARISON_CSV_COLUMNS, table_to_csv
+    from vdgns.evaluation.metrics import COMPARISON_CSV_COLUMNS, table_to_csv
 
     client = mlflow.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
@@ -354,7 +354,7 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
 
 
 def _code_version() -> str:
-    from vdgns.version import code_version
+    from vdgns.tracking.version import code_version
 
     return code_version()
 

@@ -11,8 +11,8 @@ class UsageError(ValueError):
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    from vdgns.data import DataError
-    from vdgns.schema import SchemaError
+    from vdgns.data.dataset import DataError
+    from vdgns.data.schema import SchemaError
     from vdgns.tracking import TrackingError
 
     return (DataError, SchemaError, TrackingError, UsageError)

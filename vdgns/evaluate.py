@@ -1,7 +1,7 @@
 """``python -m vdgns.evaluate --run-id ID [--tracking-uri URI] [--checkpoint PATH]
 [--data-root DIR] [--preset paper|tiny] [--config FILE]``
 
-Re-runs the paper's evaluation (:mod:`vdgns.callbacks`) on a trained run and logs it into that
+Re-runs the paper's evaluation (:mod:`vdgns.evaluation.callbacks`) on a trained run and logs it into that
 same MLflow run: the model is the run's logged model (``runs:/ID/model``; else its best
 checkpoint artifact) or ``--checkpoint``; the data folder is the run's ``data.root`` parameter
 unless given, with the run's other ``data.*`` settings; the evaluation sizes are those of the
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
 import os
 import sys
 
@@ -75,44 +74,28 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 # ---------------------------------------------------------------------------- the data
 
 
-def _param_value(text: str):
-    """A logged parameter back to its value ("None" -> None, "3" -> 3, "data/x" -> "data/x")."""
-    text = {"None": "null", "True": "true", "False": "false"}.get(text, text)
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def datamodule_from_run(params: dict[str, str], root: str | None, verify: bool | None = None):
-    """The run's :class:`VideoStateDataModule` (its ``data.*`` parameters), at ``root`` if given.
+def datamodule_from_run(config: dict, root: str | None, verify: bool | None = None):
+    """The run's :class:`VideoStateDataModule`, from the ``data`` section of its logged
+    ``config.yaml`` (:func:`vdgns.tracking.run_config`), at ``root`` if given.
 
     Whether the files are verified is this evaluation's choice (``verify``, default the data
-    module's), never the training run's.
+    module's), never the training run's. Options the run has and this version does not are
+    left out (a run made by an older version).
     """
-    from vdgns.data import DataError, VideoStateDataModule, resolve_root
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.data.dataset import DataError, resolve_root
 
-    kwargs = {} if verify is None else {"verify": verify}
-    for name in inspect.signature(VideoStateDataModule.__init__).parameters:
-        if name == "verify":
-            continue
-        if name == "noise":
-            noise = {
-                k.split(".", 2)[2]: _param_value(v)
-                for k, v in params.items()
-                if k.startswith("data.noise.")
-            }
-            if noise:
-                kwargs["noise"] = noise
-        elif f"data.{name}" in params:
-            kwargs[name] = _param_value(params[f"data.{name}"])
+    known = set(inspect.signature(VideoStateDataModule.__init__).parameters) - {"self", "verify"}
+    kwargs = {k: v for k, v in (config.get("data") or {}).items() if k in known}
+    if verify is not None:
+        kwargs["verify"] = verify
     if root is not None:
         kwargs["root"] = root
-    if "root" not in kwargs:
-        raise UsageError("the run has no data.root parameter: pass --data-root DIR")
+    if not kwargs.get("root"):
+        raise UsageError("the run's config.yaml has no data.root: pass --data-root DIR")
     path = resolve_root(kwargs["root"])
     if not path.is_dir():
-        where = "--data-root" if root is not None else "the run's data.root parameter"
+        where = "--data-root" if root is not None else "the run's data.root"
         raise DataError(
             f"data folder {path} ({where}) does not exist: pass --data-root DIR, or make it "
             f"with `make data PRESET=<preset>`"
@@ -144,7 +127,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     run = tracking.get_run(uri, args.run_id)
     tags = run.data.tags
     preset = args.preset or (tags.get("preset") if tags.get("preset") in PRESETS else "paper")
-    dm = datamodule_from_run(run.data.params, args.data_root, args.data_verify)
+    dm = datamodule_from_run(tracking.run_config(uri, run), args.data_root, args.data_verify)
     if tags.get("dataset_hash") not in (None, dm.dataset_hash):
         print(
             f"WARNING: {dm.root} is data set {dm.dataset_hash}, the run trained on "
@@ -156,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     import lightning as L
     from lightning.pytorch.loggers import MLFlowLogger
 
-    from vdgns.callbacks import default_callbacks
+    from vdgns.evaluation.callbacks import default_callbacks
     from vdgns.quiet import no_leafspec_warning, no_litlogger_tip
 
     callbacks = default_callbacks(preset, args.config)

@@ -61,8 +61,8 @@ def build_cli(model: str, preset: str, args: list[str]):
     """The LightningCLI of ``model`` (instantiated, not run)."""
     from lightning.pytorch.cli import LightningCLI
 
-    from vdgns.data import VideoStateDataModule
-    from vdgns.modules import MODELS
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.models.simulator import MODELS
     from vdgns.quiet import no_litlogger_tip
 
     class CLI(LightningCLI):
@@ -156,7 +156,7 @@ def _seed_of(seed) -> int:
 def main(argv: list[str] | None = None) -> str | None:
     """Train; returns the MLflow run id (None on ranks other than 0)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    from vdgns.modules import MODELS
+    from vdgns.models.simulator import MODELS
 
     model_name, argv = _pop_choice(argv, "--model", list(MODELS), "vdgns")
     preset, argv = _pop_choice(argv, "--preset", PRESETS, "paper")
@@ -172,10 +172,10 @@ def run(cli, model_name: str, preset: str) -> str | None:
     from lightning.fabric.utilities.rank_zero import rank_zero_only
 
     from vdgns import tracking
-    from vdgns.checkpoint import AtomicCheckpointIO
-    from vdgns.logger import ResumableMLFlowLogger
     from vdgns.quiet import no_leafspec_warning
-    from vdgns.version import code_version
+    from vdgns.tracking.checkpoint import AtomicCheckpointIO
+    from vdgns.tracking.logger import ResumableMLFlowLogger
+    from vdgns.tracking.version import code_version
 
     cfg = cli.config
     trainer, model, dm = cli.trainer, cli.model, cli.datamodule

@@ -17,7 +17,7 @@ Logs a run (tag ``kind=probe``) to MLflow: accuracy and silhouette of P on both 
     python -m vdgns.probe --data.appearance.kind random          # re-render every draw
     python -m vdgns.probe --data.appearance.kind random --data.appearance.held_out_backgrounds 3
 
-With ``--data.appearance.kind random`` (:mod:`vdgns.appearance`) every training video drawn is
+With ``--data.appearance.kind random`` (:mod:`vdgns.data.appearance`) every training video drawn is
 re-rendered with a random colour, opacity, background and mirror image, as training does with
 the same option; with held-out backgrounds the accuracy on the test videos that show one of them
 is reported apart (``probe/test_accuracy_held_out_backgrounds``).
@@ -41,14 +41,16 @@ import torch.nn.functional as F
 import yaml
 from sklearn.metrics import confusion_matrix
 
-from vdgns import metrics, schema, tracking
-from vdgns.appearance import KINDS, AppearanceConfig
-from vdgns.data import DataError, StateDataset, resolve_root
+from vdgns import tracking
+from vdgns.data import schema
+from vdgns.data.appearance import KINDS, AppearanceConfig
+from vdgns.data.dataset import DataError, StateDataset, resolve_root
+from vdgns.data.schema import MATERIALS
 from vdgns.errors import UsageError, run_main
-from vdgns.evaluation import read_videos
+from vdgns.evaluation import metrics
+from vdgns.evaluation.studies import read_videos
+from vdgns.models.simulator import VideoEncoderConfig
 from vdgns.models.video import VideoEncoder
-from vdgns.modules import VideoEncoderConfig
-from vdgns.schema import MATERIALS
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "model" / "vdgns.yaml"
 FIT_CONF = CONF.parent.parent / "fit" / "default.yaml"
@@ -58,7 +60,7 @@ def load_videos(
     root: Path, split: str, frames: int | None = None
 ) -> tuple[torch.Tensor, np.ndarray]:
     """All videos of a split as one ``(K, F, H, W, C)`` uint8 tensor and their material indices
-    (read and checked as training reads them: :class:`vdgns.data.StateDataset`)."""
+    (read and checked as training reads them: :class:`vdgns.data.dataset.StateDataset`)."""
     path = schema.split_path(root, split)
     if not path.exists():
         raise DataError(f"{path} is missing: {schema.REGENERATE}")
@@ -264,7 +266,7 @@ def main(argv: list[str] | None = None) -> dict:
     tracking.prepare_store(uri)
     mlflow.set_tracking_uri(uri)
     mlflow.set_experiment(a.experiment)
-    from vdgns.version import code_version
+    from vdgns.tracking.version import code_version
 
     name = a.run_name or f"probe-{meta.get('name', root.name)}-s{a.seed}"
     history = []

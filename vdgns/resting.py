@@ -66,11 +66,11 @@ class RestingResult:
 
 def at_rest(ds, material: str, start: int, rest_speed: float = REST_SPEED) -> list[int]:
     """Test trajectories of ``material`` with no particle faster than ``rest_speed`` at ``start``."""
-    from vdgns.schema import MATERIALS
+    from vdgns.data.schema import MATERIALS
 
     out = []
     for k in np.flatnonzero(ds.material_index == MATERIALS.index(material)):
-        p = ds.file[ds.names[k]]["position"][start - 1 : start + 1]
+        p = ds.read_positions(k, slice(start - 1, start + 1))
         if np.linalg.norm(p[1] - p[0], axis=1).max() < rest_speed:
             out.append(int(k))
     return out
@@ -79,7 +79,7 @@ def at_rest(ds, material: str, start: int, rest_speed: float = REST_SPEED) -> li
 def _windows(ds, trajs: Sequence[int], start: int, c: int):
     import torch
 
-    pos = [ds.file[ds.names[k]]["position"][start - c : start + 1] for k in trajs]
+    pos = [ds.read_positions(k, slice(start - c, start + 1)) for k in trajs]
     sizes = [p.shape[1] for p in pos]
     window = torch.from_numpy(np.concatenate(pos, axis=1)).transpose(0, 1).contiguous()
     batch = torch.repeat_interleave(torch.arange(len(trajs)), torch.tensor(sizes))
@@ -93,7 +93,7 @@ def probe(model, window, batch, encoding) -> dict[str, float]:
     down at each of :data:`PROBE_VELOCITIES` (the window's positions spread along y)."""
     import torch
 
-    from vdgns.features import build_graph
+    from vdgns.data.features import build_graph
 
     stats = model.stats
     bottom = (window[:, -1, 1] - stats.bounds[1, 0]) < BOTTOM
@@ -129,9 +129,9 @@ def resting_pile(
     """The resting-pile check and :func:`probe` of ``model`` on the at-rest ``material`` states."""
     import torch
 
-    from vdgns.evaluation import evaluating
-    from vdgns.rollout import rollout
-    from vdgns.schema import MATERIALS
+    from vdgns.data.schema import MATERIALS
+    from vdgns.evaluation.studies import evaluating
+    from vdgns.models.rollout import rollout
 
     ds = dm.dataset("test")
     trajs = at_rest(ds, material, start, rest_speed)[:max_trajectories]
@@ -146,7 +146,7 @@ def resting_pile(
     window, batch, bounds = _windows(ds, trajs, start, c)
     solver = []
     for k in trajs:
-        p = ds.file[ds.names[k]]["position"][start:]
+        p = ds.read_positions(k, slice(start, None))
         solver.append(float(np.linalg.norm(p - p[0], axis=2).max()))
     tolerance = tolerance_factor * max(solver)
     device = next(model.parameters()).device
@@ -154,7 +154,7 @@ def resting_pile(
     motion, height, passed = {}, {}, {}
     with evaluating(model):
         if model.takes_video:
-            from vdgns.evaluation import _encode, _others_of_class, read_videos
+            from vdgns.evaluation.studies import _encode, _others_of_class, read_videos
 
             rng = np.random.default_rng(0)
             videos = [int(rng.choice(_others_of_class(ds.material_index, k))) for k in trajs]
@@ -240,7 +240,7 @@ def _jsonable(r: RestingResult) -> dict:
 
 def main(argv: list[str] | None = None) -> list[RestingResult]:
     from vdgns import tracking
-    from vdgns.data import VideoStateDataModule
+    from vdgns.data.datamodule import VideoStateDataModule
     from vdgns.simulate import load_trained_run
 
     p = argparse.ArgumentParser(prog="python -m vdgns.resting", description=__doc__.split("\n")[0])

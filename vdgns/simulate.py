@@ -25,7 +25,7 @@ prediction and, for a test state, the truth, side by side.
 For VDGNS it also prints which material P is nearest to, by the P of the run's training videos
 (encoded again from its data set; ``--data-root`` if it moved): the nearest material mean and a
 linear probe's probabilities, with the probe's accuracy on the run's unseen test videos
-(``eval/encoding/linear_acc_test``, logged by :class:`vdgns.callbacks.EncodingProbe`).
+(``eval/encoding/linear_acc_test``, logged by :class:`vdgns.evaluation.callbacks.EncodingProbe`).
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from vdgns import tracking
+from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
-from vdgns.schema import MATERIALS, VIDEO_SIZE
 
 #: The test state starts at t = 1 s, like the evaluation's rollouts.
 START_TIME = 1.0
@@ -236,9 +236,9 @@ class TrainedRun:
     """A trained model and what its run knows about its data set."""
 
     run_id: str
-    model: object  # vdgns.modules.Simulator
+    model: object  # vdgns.models.simulator.Simulator
     model_name: str
-    params: dict[str, str]
+    config: dict  # the run's resolved configuration (its config.yaml: data, model, trainer)
     tags: dict[str, str]
     metadata: dict  # the data set's metadata.json as logged with the run ({} if absent)
     metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
@@ -252,9 +252,9 @@ class TrainedRun:
         return float(self.metadata.get("dt", 0.01))
 
     def data_root(self, override: str | None = None) -> Path:
-        from vdgns.data import resolve_root
+        from vdgns.data.dataset import resolve_root
 
-        root = override or self.params.get("data.root")
+        root = override or (self.config.get("data") or {}).get("root")
         if not root:
             raise SimulationError(
                 f"run {self.run_id} records no data.root: pass --data-root DIR (the folder of "
@@ -263,8 +263,8 @@ class TrainedRun:
         return resolve_root(root)
 
     def video_frames(self) -> int | None:
-        v = self.params.get("data.video_frames")
-        return int(v) if v not in (None, "", "None", "null") else None
+        v = (self.config.get("data") or {}).get("video_frames")
+        return None if v is None else int(v)
 
 
 def load_trained_run(
@@ -286,15 +286,23 @@ def load_trained_run(
             )
     name = str(getattr(model, "model_name", run.data.tags.get("model", "?")))
     return TrainedRun(
-        run_id, model, name, dict(run.data.params), dict(run.data.tags), metadata,
+        run_id, model, name, tracking.run_config(uri, run), dict(run.data.tags), metadata,
         dict(run.data.metrics),
     )  # fmt: skip
 
 
+def _split(trained: TrainedRun, path: Path):
+    """``path`` read as training reads a split (:class:`vdgns.data.dataset.StateDataset`),
+    with the run's history and video length."""
+    from vdgns.data.dataset import StateDataset
+
+    return StateDataset(path, trained.history, 0, trained.video_frames(), pairing="any")
+
+
 def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None = None):
-    """The run's test split, validated (its data set's sha256 verified unless ``verify`` is
-    False), and a clear error when it is not there."""
-    from vdgns import schema
+    """The run's test split (a :class:`~vdgns.data.dataset.StateDataset`; its data set's sha256
+    verified unless ``verify`` is False), and a clear error when it is not there."""
+    from vdgns.data import schema
 
     root = trained.data_root(data_root)
     path = schema.split_path(root, "test")
@@ -303,7 +311,6 @@ def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None =
             f"{path} does not exist: --test-video / --test-state read the test split of the "
             f"run's data set; pass --data-root DIR or {schema.REGENERATE}"
         )
-    info = schema.validate(path)
     run_hash, data_meta = trained.tags.get("dataset_hash"), schema.load_metadata(root)
     data_hash = schema.verify_files(root, data_meta, skip=verify is False).dataset_hash
     if run_hash and data_hash != run_hash:
@@ -311,51 +318,39 @@ def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None =
             f"WARNING: {root} has dataset_hash {data_hash}, the run was trained on {run_hash}",
             file=sys.stderr,
         )
-    return info
+    return _split(trained, path)
 
 
-def _check_index(k: int, info, flag: str) -> str:
-    n = len(info.names)
+def _check_index(k: int, ds, flag: str) -> str:
+    n = ds.n_traj
     if not 0 <= k < n:
         raise SimulationError(
-            f"{flag} {k} is out of range: {info.path} holds {n} test trajectories (0..{n - 1})"
+            f"{flag} {k} is out of range: {ds.path} holds {n} test trajectories (0..{n - 1})"
         )
-    return info.names[k]
+    return ds.names[k]
 
 
 def read_test_video(
     trained: TrainedRun, k: int, data_root: str | None, verify: bool | None = None
 ) -> tuple[np.ndarray, str, str]:
     """Video (F, 64, 64, 3) uint8 of test trajectory ``k`` (the frames the model trained on)."""
-    import h5py
-
-    from vdgns import schema
-
-    info = _test_file(trained, data_root, verify)
-    name = _check_index(k, info, "--test-video")
-    with h5py.File(info.path, "r") as f:
-        video = schema.read(f[name]["video"], np.s_[: trained.video_frames()])
-    return video, f"{info.path}:{name}/video", info.materials[k]
+    ds = _test_file(trained, data_root, verify)
+    name = _check_index(k, ds, "--test-video")
+    return ds.read_video(k), f"{ds.path}:{name}/video", ds.info.materials[k]
 
 
 def read_test_state(
     trained: TrainedRun, k: int, data_root: str | None, n_steps: int, verify: bool | None = None
 ) -> tuple[np.ndarray, np.ndarray, str, str]:
     """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
-    import h5py
-
-    from vdgns import schema
-
-    info = _test_file(trained, data_root, verify)
-    name = _check_index(k, info, "--test-state")
+    ds = _test_file(trained, data_root, verify)
+    name = _check_index(k, ds, "--test-state")
     t0, c = round(START_TIME / trained.dt), trained.history
-    with h5py.File(info.path, "r") as f:
-        pos = f[name]["position"]
-        if t0 + 1 >= pos.shape[0]:
-            raise SimulationError(f"{info.path}: {name} has only {pos.shape[0]} frames")
-        window = schema.read(pos, np.s_[t0 - c : t0 + 1]).transpose(1, 0, 2)
-        truth = schema.read(pos, np.s_[t0 + 1 : t0 + 1 + n_steps])
-    return window, truth, f"{info.path}:{name} at t = {START_TIME:g} s", info.materials[k]
+    if t0 + 1 >= ds.info.n_frames:
+        raise SimulationError(f"{ds.path}: {name} has only {ds.info.n_frames} frames")
+    window = ds.read_positions(k, slice(t0 - c, t0 + 1)).transpose(1, 0, 2)
+    truth = ds.read_positions(k, slice(t0 + 1, t0 + 1 + n_steps))
+    return window, truth, f"{ds.path}:{name} at t = {START_TIME:g} s", ds.info.materials[k]
 
 
 def disc_state(
@@ -436,13 +431,13 @@ def nearest_material(
     """Which material ``encoding`` (P,) is nearest to, by the P of the run's training videos.
 
     Encodes every training video of the run's data set (the frames it trained on) and applies
-    :func:`vdgns.metrics.nearest_material` (nearest class mean and a linear probe's
+    :func:`vdgns.evaluation.metrics.nearest_material` (nearest class mean and a linear probe's
     probabilities). Returns ``(result, "")``, or ``(None, why not)`` without a training split.
     """
-    import h5py
     import torch
 
-    from vdgns import metrics, schema
+    from vdgns.data import schema
+    from vdgns.evaluation import metrics
 
     try:
         root = trained.data_root(data_root)
@@ -451,15 +446,14 @@ def nearest_material(
     path = schema.split_path(root, "train")
     if not path.exists():
         return None, f"{path} does not exist: pass --data-root DIR (the run's data set)"
-    info = schema.validate(path)
-    model, frames = trained.model, trained.video_frames()
+    ds, model = _split(trained, path), trained.model
     encodings = []
-    with h5py.File(path, "r") as f, torch.no_grad():
-        for i in range(0, len(info.names), chunk):
-            videos = np.stack([f[n]["video"][:frames] for n in info.names[i : i + chunk]])
+    with torch.no_grad():
+        for i in range(0, ds.n_traj, chunk):
+            videos = np.stack([ds.read_video(k) for k in range(i, min(i + chunk, ds.n_traj))])
             encodings.append(model.encode_video(torch.from_numpy(videos).to(model.device)).cpu())
     train = torch.cat(encodings).double().numpy()
-    return metrics.nearest_material(train, info.materials, encoding), ""
+    return metrics.nearest_material(train, ds.info.materials, encoding), ""
 
 
 def roll(
@@ -471,12 +465,12 @@ def roll(
 ):
     """(n_steps, N, 2) predicted positions; NaN after the state diverged (it stops there).
 
-    ``walls``: the MPM solver's walls in the integrator (:func:`vdgns.rollout.wall_boundary`;
-    None: :data:`vdgns.rollout.WALLS`).
+    ``walls``: the MPM solver's walls in the integrator (:func:`vdgns.models.rollout.wall_boundary`;
+    None: :data:`vdgns.models.rollout.WALLS`).
     """
     import torch
 
-    from vdgns.rollout import WALLS, rollout
+    from vdgns.models.rollout import WALLS, rollout
 
     walls = WALLS if walls is None else walls
 
@@ -493,7 +487,7 @@ def roll(
 
 def write_trajectory(path: str | Path, sim: Simulation) -> Path:
     """``.h5`` (datasets + attributes) or ``.npz`` with the arrays and the provenance."""
-    from vdgns.version import code_version
+    from vdgns.tracking.version import code_version
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -542,7 +536,7 @@ def write_animation(
     """GIF, real time at stride 5 (20 fps): the video (looped), the prediction, the truth."""
     from PIL import Image, ImageDraw
 
-    from vdgns.plots import UNIT_BOX, draw_particles, material_colour, save_gif
+    from vdgns.evaluation.plots import UNIT_BOX, draw_particles, material_colour, save_gif
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -602,7 +596,7 @@ def _parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="the solver's walls in the integrator: a particle stepped beyond a wall goes back on "
-        "it, its velocity into the wall removed (default: vdgns.rollout.WALLS, on)",
+        "it, its velocity into the wall removed (default: vdgns.models.rollout.WALLS, on)",
     )
     p.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
@@ -673,7 +667,7 @@ def choose_video(
 
 def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     """Everything but the writing: load, read the video, build the state, encode, roll out."""
-    from vdgns.metrics import wasserstein_curve
+    from vdgns.evaluation.metrics import wasserstein_curve
 
     if args.out.suffix not in (".h5", ".hdf5", ".npz"):
         raise SimulationError(f"--out {args.out}: write .h5 or .npz")
@@ -745,7 +739,7 @@ def main(argv: list[str] | None = None) -> Simulation:
     t = len(sim.positions)
     d = sim.diverged_frame
     status = "stayed finite and in the box" if d < 0 else f"DIVERGED at t = {sim.time[d]:.2f} s"
-    from vdgns.rollout import WALLS
+    from vdgns.models.rollout import WALLS
 
     walls = "on" if (WALLS if args.walls is None else args.walls) else "off"
     print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}; integrator walls {walls}")

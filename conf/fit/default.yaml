@@ -26,13 +26,13 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: epoch
-    # the paper's Results (vdgns.callbacks), computed at the end of testing on rank 0 and logged
+    # the paper's Results (vdgns.evaluation.callbacks), computed at the end of testing on rank 0 and logged
     # to MLflow under eval/* and evaluation/*; `every_n_epochs: n` also runs one during fit.
     # conf/fit/tiny.yaml repeats this whole list with cheap sizes (a list replaces, not merges)
-    - class_path: vdgns.callbacks.OneStepMSE        # Table 1
+    - class_path: vdgns.evaluation.callbacks.OneStepMSE        # Table 1
       init_args:
         state_stride: 1           # every test state ("averaged across the whole evaluation dataset")
-    - class_path: vdgns.callbacks.Rollout           # Figure 1 top-middle, GIFs
+    - class_path: vdgns.evaluation.callbacks.Rollout           # Figure 1 top-middle, GIFs
       init_args:
         start: 100                # t = 1 s
         steps: 300                # to t = 4 s (cut to the 299 steps a 400-frame trajectory holds)
@@ -42,28 +42,28 @@ trainer:
         gif_stride: 5             # real time at 20 fps
         escape: null              # as the paper: average every rollout, however far it drifts
         walls: true               # the solver's walls in the integrator (docs/results.md, Rollouts)
-    - class_path: vdgns.callbacks.NoiseRobustness   # Figure 1 top-left
+    - class_path: vdgns.evaluation.callbacks.NoiseRobustness   # Figure 1 top-left
       init_args:
         levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
         state_stride: 10
-    - class_path: vdgns.callbacks.LatentSpace       # Figure 1 top-right (VDGNS)
+    - class_path: vdgns.evaluation.callbacks.LatentSpace       # Figure 1 top-right (VDGNS)
       init_args:
         quantile: 0.85
-    - class_path: vdgns.callbacks.Silhouette        # Figure 1 bottom-left (VDGNS)
+    - class_path: vdgns.evaluation.callbacks.Silhouette        # Figure 1 bottom-left (VDGNS)
       init_args:
         lengths: [5, 10, 20, 40, 80]
-    - class_path: vdgns.callbacks.EncodingProbe     # P of unseen videos (VDGNS): classifiers
+    - class_path: vdgns.evaluation.callbacks.EncodingProbe     # P of unseen videos (VDGNS): classifiers
       init_args:                                    # fitted on train videos' P, scored on test's
         k: 5                      # neighbours of the k-NN vote
         C: 1.0                    # inverse L2 strength of the logistic regression on standardised P
-    - class_path: vdgns.callbacks.Linearity         # Figure 1 bottom-middle (VDGNS)
+    - class_path: vdgns.evaluation.callbacks.Linearity         # Figure 1 bottom-middle (VDGNS)
       init_args:
         n_interp: 10
         n_states: 16
-    - class_path: vdgns.callbacks.FrictionSweep     # Figure 1 bottom-right
+    - class_path: vdgns.evaluation.callbacks.FrictionSweep     # Figure 1 bottom-right
       init_args:
         state_stride: 1
-    - class_path: vdgns.callbacks.Figure1           # the six panels in one figure
+    - class_path: vdgns.evaluation.callbacks.Figure1           # the six panels in one figure
 data:
   root: data/paper
   batch_size: 8               # states per batch and per device (the paper's 8)
@@ -79,7 +79,7 @@ data:
     velocity_std: 0.002
     wall_std: 0.0
     correct_target: false     # the paper's clean targets; true: corrected for the velocity noise
-  appearance:                 # how training videos look (vdgns/appearance.py)
+  appearance:                 # how training videos look (vdgns/data/appearance.py)
     kind: random              # re-rendered at every draw: random colour, opacity, background; `stored`: the paper's
     mirror: true              # half of the draws mirrored left-right
     backgrounds: null         # null: the photographs the data set was rendered with; or a folder of your own

@@ -23,10 +23,10 @@ trainer:
       init_args:
         logging_interval: epoch
     # the evaluation callbacks, sized for seconds on a CPU
-    - class_path: vdgns.callbacks.OneStepMSE
+    - class_path: vdgns.evaluation.callbacks.OneStepMSE
       init_args:
         state_stride: 20
-    - class_path: vdgns.callbacks.Rollout
+    - class_path: vdgns.evaluation.callbacks.Rollout
       init_args:
         start: 100
         steps: 100                # to t = 2 s (a barely trained model piles particles up: slow)
@@ -35,29 +35,29 @@ trainer:
         n_animations: 2
         gif_stride: 10
         walls: true
-    - class_path: vdgns.callbacks.NoiseRobustness
+    - class_path: vdgns.evaluation.callbacks.NoiseRobustness
       init_args:
         levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
         state_stride: 60
-    - class_path: vdgns.callbacks.LatentSpace
+    - class_path: vdgns.evaluation.callbacks.LatentSpace
       init_args:
         quantile: 0.85
         grid_size: 50
-    - class_path: vdgns.callbacks.Silhouette
+    - class_path: vdgns.evaluation.callbacks.Silhouette
       init_args:
         lengths: [5, 10, 20, 40, 80]
-    - class_path: vdgns.callbacks.EncodingProbe
+    - class_path: vdgns.evaluation.callbacks.EncodingProbe
       init_args:
         k: 5
         C: 1.0
-    - class_path: vdgns.callbacks.Linearity
+    - class_path: vdgns.evaluation.callbacks.Linearity
       init_args:
         n_interp: 5
         n_states: 2
-    - class_path: vdgns.callbacks.FrictionSweep
+    - class_path: vdgns.evaluation.callbacks.FrictionSweep
       init_args:
         state_stride: 30
-    - class_path: vdgns.callbacks.Figure1
+    - class_path: vdgns.evaluation.callbacks.Figure1
 data:
   root: data/tiny
   val_state_stride: 20

@@ -3,7 +3,7 @@
 #       --config docs/conf/encoding_probe.yaml --limit-test-batches 1
 trainer:
   callbacks:
-    - class_path: vdgns.callbacks.EncodingProbe
+    - class_path: vdgns.evaluation.callbacks.EncodingProbe
       init_args: {k: 5, C: 1.0}
-    - class_path: vdgns.callbacks.Silhouette
+    - class_path: vdgns.evaluation.callbacks.Silhouette
       init_args: {lengths: [80]}

@@ -5,9 +5,9 @@ import sys
 
 import torch
 
-from vdgns.data import VideoStateDataModule
-from vdgns.evaluation import read_videos
-from vdgns.modules import VDGNS
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.evaluation.studies import read_videos
+from vdgns.models.simulator import VDGNS
 
 torch.set_num_threads(1)
 m = VDGNS.load_from_checkpoint(sys.argv[1], map_location="cpu", weights_only=False).eval()

@@ -8,9 +8,10 @@ import mlflow
 import numpy as np
 import torch
 
-from vdgns import evaluation, tracking
-from vdgns.data import VideoStateDataModule
-from vdgns.schema import MATERIALS
+from vdgns import tracking
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.schema import MATERIALS
+from vdgns.evaluation import studies
 
 run_id, root = sys.argv[1], sys.argv[2]
 stride = int(sys.argv[3]) if len(sys.argv) > 3 else 10
@@ -31,7 +32,7 @@ tables = {
 mat = ds.material_index[states // len(ds.frames)]
 with torch.no_grad():
     for name, table in tables.items():
-        mse = evaluation._state_mse(model, dm, ds, states, videos, table)
+        mse = studies._state_mse(model, dm, ds, states, videos, table)
         print(
             f"{name:>20}: "
             + "  ".join(f"{m} {mse[mat == i].mean() * 1e8:.2f}" for i, m in enumerate(MATERIALS))

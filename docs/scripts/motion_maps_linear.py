@@ -14,7 +14,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from vdgns.schema import MATERIALS
+from vdgns.data.schema import MATERIALS
 
 
 def features(path: str) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,7 @@
     python docs/scripts/rollout_times.py RUN_ID [--trajectories N] [--out FILE.json]
 
 Rolls every test trajectory of the run's data set (or ``N`` of them, balanced over the
-materials) out from t = 1 s with :func:`vdgns.evaluation.rollouts`, once with the walls and once
+materials) out from t = 1 s with :func:`vdgns.evaluation.studies.rollouts`, once with the walls and once
 without, and prints per material the mean W1 with its 95 % trajectory-bootstrap interval, the
 fraction of particles outside the box and the mean height error at the last frame. Logs
 nothing to MLflow (``vdgns.evaluate`` logs the default rollout, with walls).
@@ -20,8 +20,9 @@ import numpy as np
 
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
-from vdgns import evaluation, tracking
+from vdgns import tracking
 from vdgns.evaluate import datamodule_from_run
+from vdgns.evaluation import studies
 
 TIMES = (2.0, 3.0, 3.99)
 
@@ -35,7 +36,7 @@ def main() -> None:
     args = p.parse_args()
     uri = tracking.resolve_tracking_uri(args.tracking_uri)
     run = tracking.get_run(uri, args.run_id)
-    dm = datamodule_from_run(run.data.params, None)
+    dm = datamodule_from_run(tracking.run_config(uri, run), None)
     model = tracking.load_model(uri, run)
     out: dict = {"run_id": args.run_id, "model": model.model_name, "times": TIMES}
     print(
@@ -45,7 +46,7 @@ def main() -> None:
     )
     print("| --- " * (4 + len(TIMES)) + "|")
     for walls in (True, False):
-        r = evaluation.rollouts(model, dm, max_trajectories=args.trajectories, walls=walls, keep=0)
+        r = studies.rollouts(model, dm, max_trajectories=args.trajectories, walls=walls, keep=0)
         cols = [int(np.argmin(np.abs(np.asarray(r.time) - t))) for t in TIMES]
         for m, s in r.summary.items():
             cells = [

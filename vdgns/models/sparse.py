@@ -145,7 +145,7 @@ CSR_LABEL = "vdgns::csr_mm"
 
 
 def _csr_mm(matrix: Tensor, dense: Tensor) -> Tensor:
-    """``matrix @ dense`` for a CSR ``matrix``; labelled for the profiler (``vdgns.bench`` counts
+    """``matrix @ dense`` for a CSR ``matrix``; labelled for the profiler (``benchmarks.learner`` counts
     the ops under :data:`CSR_LABEL` as gathers/scatters, not as dense matmuls)."""
     with torch.profiler.record_function(CSR_LABEL):
         return matrix @ dense

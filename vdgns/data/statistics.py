@@ -1,7 +1,7 @@
 """Normalisation statistics of a training split, written to ``metadata.json`` by the generator.
 
 numpy + scipy only (the generator must not import torch). The quantities are exactly the model's
-inputs and targets (``vdgns.features`` builds them in torch; a test checks both agree):
+inputs and targets (``vdgns.data.features`` builds them in torch; a test checks both agree):
 
 * velocity ``v_t = x_t - x_{t-1}`` per frame, acceleration ``a_t = x_{t+1} - 2 x_t + x_{t-1}``,
 * edge attribute ``[|d|, d_x, d_y]`` with ``d = x_receiver - x_sender`` for pairs closer than R

@@ -1,6 +1,6 @@
 """Rollouts: the learned simulator applied to its own predictions, many trajectories at once.
 
-Uses the same feature construction as training (:func:`vdgns.features.build_graph`, no noise)
+Uses the same feature construction as training (:func:`vdgns.data.features.build_graph`, no noise)
 and the semi-implicit Euler integrator with dt = 1 frame. With ``walls`` the integrator also
 applies the box boundary of the MPM solver after every predicted step (:func:`wall_boundary`).
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from vdgns.features import build_graph
+from vdgns.data.features import build_graph
 from vdgns.models import semi_implicit_euler
 
 #: Walls in the integrator by default (every rollout path: evaluation, simulate): chosen by
@@ -63,7 +63,7 @@ def rollout(
     """Roll ``n_steps`` frames forward from the (N, C + 1, 2) ``window`` of S states.
 
     Args:
-        model: a :class:`vdgns.modules.Simulator` (uses its statistics and GNS).
+        model: a :class:`vdgns.models.simulator.Simulator` (uses its statistics and GNS).
         window: positions x_{t-C} .. x_t of every particle.
         batch: (N,) state index of every particle.
         encoding: (S, P) physical encoding of every state.

@@ -25,8 +25,8 @@ import h5py
 import numpy as np
 
 from data_gen import render
-from vdgns import schema
-from vdgns.schema import SplitInfo
+from vdgns.data import schema
+from vdgns.data.schema import SplitInfo
 
 KINDS = ("stored", "random")
 

@@ -1,4 +1,4 @@
-"""``python -m data_gen.bench [--preset paper] [--quick]``: time the data generator end to end.
+"""``python -m benchmarks.generation [--preset paper] [--quick]``: time the data generator end to end.
 
 Two measurements (``make bench-data``; ``docs/benchmarks.md`` explains them):
 
@@ -16,7 +16,7 @@ Two measurements (``make bench-data``; ``docs/benchmarks.md`` explains them):
    which cost milliseconds to draw).
 
 The numbers are printed as a table and stored under the key ``"data_gen"`` of
-``bench/results.json`` (the other benchmark, ``python -m vdgns.bench``, writes ``"vdgns"``).
+``bench/results.json`` (the other benchmark, ``python -m benchmarks.learner``, writes ``"vdgns"``).
 This module never imports torch.
 """
 
@@ -182,7 +182,7 @@ def _patch_worker() -> None:
     if _WORKER_ORIGINAL:
         return
     from data_gen import mpm, render
-    from vdgns import schema
+    from vdgns.data import schema
 
     for module, attr, name in (
         (mpm, "simulate", "simulate"),
@@ -491,7 +491,7 @@ def format_report(res: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m data_gen.bench",
+        prog="python -m benchmarks.generation",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,10 +1,10 @@
 """The paper's Results computed from a trained simulator and its data module: plain functions.
 
-No Lightning trainer and no MLflow here: a model (a :class:`vdgns.modules.Simulator`, VDGNS or
-the baseline) and a :class:`vdgns.data.VideoStateDataModule` in, numpy results out. Every
+No Lightning trainer and no MLflow here: a model (a :class:`vdgns.models.simulator.Simulator`, VDGNS or
+the baseline) and a :class:`vdgns.data.datamodule.VideoStateDataModule` in, numpy results out. Every
 function runs under ``torch.no_grad()`` in eval mode on the model's device and batches many
 states into one graph (at most ``max_nodes`` particles per forward pass); the numbers are then
-reduced by :mod:`vdgns.metrics`:
+reduced by :mod:`vdgns.evaluation.metrics`:
 
 * :func:`one_step` - one-step acceleration MSE of every (strided) state -> Table 1;
 * :func:`rollouts` - 1 s -> 4 s rollouts of the test trajectories, Wasserstein-1 per frame;
@@ -39,11 +39,12 @@ import torch
 from sklearn.decomposition import PCA
 from torch import Tensor
 
-from vdgns import metrics, schema
-from vdgns.data import DataError, StateDataset, VideoStateDataModule, collate
-from vdgns.features import NoiseConfig
-from vdgns.rollout import WALLS, rollout
-from vdgns.schema import MATERIALS
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import DataError, StateDataset, collate
+from vdgns.data.features import NoiseConfig
+from vdgns.data.schema import MATERIALS
+from vdgns.evaluation import metrics
+from vdgns.models.rollout import WALLS, rollout
 
 #: Most particles in one graph (one forward pass); bounds the memory of the edge latents.
 MAX_NODES = 30_000
@@ -102,10 +103,7 @@ def _device(model) -> torch.device:
 
 def read_videos(ds: StateDataset, trajectories: Sequence[int], frames: int | None) -> np.ndarray:
     """(K, F, 64, 64, 3) uint8 videos; ``frames=None`` takes the data module's ``video_frames``."""
-    if frames is None:
-        return np.stack([ds.read_video(k) for k in trajectories])
-    videos = [schema.read(ds.file[ds.names[k]]["video"], np.s_[:frames]) for k in trajectories]
-    return np.stack(videos)
+    return np.stack([ds.read_video(k, frames=frames) for k in trajectories])
 
 
 def _encode(model, videos: np.ndarray) -> Tensor:
@@ -129,27 +127,6 @@ def encode_videos(model, ds: StateDataset, frames: int | None = None) -> np.ndar
         return _encode(model, read_videos(ds, range(ds.n_traj), frames)).cpu().double().numpy()
 
 
-def _sample(
-    ds: StateDataset, window: np.ndarray, k: int, t: int, video: int
-) -> dict[str, Tensor | int]:
-    """One state in the layout of :meth:`StateDataset.__getitem__`, without reading a video.
-
-    ``window`` is x_{t-C} .. x_{t+1} ``(C + 2, N, 2)``; the target is the same finite
-    difference as the data set's, a_t = x_{t+1} - 2 x_t + x_{t-1}.
-    """
-    w = torch.from_numpy(np.ascontiguousarray(window)).transpose(0, 1)  # (N, C + 2, 2)
-    return {
-        "window": w[:, :-1],
-        "target": w[:, -1] - 2 * w[:, -2] + w[:, -3],
-        "video": torch.zeros(0, dtype=torch.uint8),
-        "material": int(ds.material_index[k]),
-        "video_material": int(ds.material_index[video]),
-        "trajectory": int(k),
-        "video_trajectory": int(video),
-        "frame": int(t),
-    }
-
-
 def _state_batches(
     ds: StateDataset, states: np.ndarray, videos: np.ndarray, max_nodes: int
 ) -> Iterator[tuple[np.ndarray, dict]]:
@@ -166,12 +143,12 @@ def _state_batches(
     for i, (s, v) in enumerate(zip(states, videos)):
         k, t = ds.state(int(s))
         if k != cached_k:
-            cached_k, positions = k, schema.read(ds.file[ds.names[k]]["position"])
+            cached_k, positions = k, ds.read_positions(k)
         n = positions.shape[1]
         if samples and nodes + n > max_nodes:
             yield np.array(index), collate(samples)
             samples, index, nodes = [], [], 0
-        samples.append(_sample(ds, positions[t - c : t + 2], k, t, int(v)))
+        samples.append(ds.sample(positions[t - c : t + 2], k, t, int(v)))
         index.append(i)
         nodes += n
     if samples:
@@ -261,7 +238,7 @@ class OneStepResult:
     encoding_material: np.ndarray
 
     def table(self) -> dict[str, dict[str, float]]:
-        """:func:`vdgns.metrics.one_step_mse_table`: mean, std, the 95 % interval of the mean
+        """:func:`vdgns.evaluation.metrics.one_step_mse_table`: mean, std, the 95 % interval of the mean
         from a bootstrap over the trajectories, count[, encoding_variance]."""
         if self.encodings is None:
             return metrics.one_step_mse_table(self.mse, self.material, groups=self.trajectory)
@@ -342,7 +319,7 @@ class NoiseResult:
     increase_ci: dict[str, list[list[float]]] | None = None
 
     def increase_by_level(self) -> dict[str, dict[float, float]]:
-        """``{material: {level: %}}``, the layout of :func:`vdgns.plots.plot_noise_robustness`."""
+        """``{material: {level: %}}``, the layout of :func:`vdgns.evaluation.plots.plot_noise_robustness`."""
         return {m: dict(zip(self.levels, v)) for m, v in self.increase.items()}
 
 
@@ -413,14 +390,14 @@ class RolloutResult:
         material: ``(R,)`` class index; names: trajectory names; video_trajectory: the video
             used for P (index into the split).
         diverged: ``(R,)`` rollouts that left the box or became non-finite.
-        summary: :func:`vdgns.metrics.summarise_rollouts` per material.
+        summary: :func:`vdgns.evaluation.metrics.summarise_rollouts` per material.
         animations: ``[{"name", "material", "true", "pred"}]`` with ``(steps, N, 2)`` positions of
             the first few trajectories (one per material first), for GIFs.
-        walls: whether the integrator applied the walls (:func:`vdgns.rollout.wall_boundary`).
+        walls: whether the integrator applied the walls (:func:`vdgns.models.rollout.wall_boundary`).
         outside: ``(R, T)`` fraction of each rollout's particles outside the box, per frame.
         height_error: ``(R, T)`` mean predicted minus mean true height (box units), per frame.
         diagnostics: ``{"outside": ..., "height_error": ...}``, each summarised per material
-            like ``summary`` (:func:`vdgns.metrics.summarise_rollouts`).
+            like ``summary`` (:func:`vdgns.evaluation.metrics.summarise_rollouts`).
     """
 
     model: str
@@ -469,7 +446,7 @@ def rollouts(
 
     The input window is x_{start-C} .. x_start of the truth; P comes from the video of another
     trajectory of the same material (seeded) or the one-hot class. All trajectories are rolled
-    out in one batched :func:`vdgns.rollout.rollout`. ``steps`` is cut to the frames the data
+    out in one batched :func:`vdgns.models.rollout.rollout`. ``steps`` is cut to the frames the data
     holds (400 frames: 299 steps, to t = 3.99 s). W1 is evaluated every ``frame_stride``-th
     frame and at the last one. A rollout that diverges (non-finite, its graph collapsing, leaving
     the box by more than ``escape`` or W1 above ``max_error``; both None by default, as the
@@ -482,7 +459,7 @@ def rollouts(
     Args:
         max_trajectories: at most this many trajectories, balanced over materials (None: all).
         keep: predicted positions of this many trajectories are kept for animations.
-        walls: the MPM solver's walls in the integrator (:func:`vdgns.rollout.rollout`).
+        walls: the MPM solver's walls in the integrator (:func:`vdgns.models.rollout.rollout`).
     """
     ds = dm.dataset(split)
     c = ds.history
@@ -495,10 +472,7 @@ def rollouts(
     trajs = _balanced(ds.material_index, max_trajectories)
     rng = np.random.default_rng(seed)
     videos = np.array([rng.choice(_others_of_class(ds.material_index, k)) for k in trajs])
-    positions = [
-        schema.read(ds.file[ds.names[k]]["position"], np.s_[start - c : start + steps + 1])
-        for k in trajs
-    ]
+    positions = [ds.read_positions(k, slice(start - c, start + steps + 1)) for k in trajs]
     sizes = [p.shape[1] for p in positions]
     window = torch.from_numpy(np.concatenate([p[: c + 1] for p in positions], axis=1))
     window = window.transpose(0, 1).contiguous()  # (N, C + 1, 2)
@@ -673,7 +647,7 @@ class EncodingProbeResult:
     """The material read from P of videos the classifiers never saw (VDGNS).
 
     Attributes:
-        probe: :func:`vdgns.metrics.encoding_probe` of the ``fit_split`` videos' P (the
+        probe: :func:`vdgns.evaluation.metrics.encoding_probe` of the ``fit_split`` videos' P (the
             classifiers are fitted on it) and the ``eval_split`` videos' (scored on it).
         names: trajectory names of the ``eval_split`` videos (the order of ``probe["predicted"]``).
         material: ``(S',)`` their class indices.
@@ -696,10 +670,10 @@ def encoding_probe(
     eval_split: str = "test",
 ) -> EncodingProbeResult:
     """Encode the ``fit_split`` and ``eval_split`` videos, fit a linear probe and a k-NN on the
-    first and score both on the second (:func:`vdgns.metrics.encoding_probe`; VDGNS only).
+    first and score both on the second (:func:`vdgns.evaluation.metrics.encoding_probe`; VDGNS only).
 
     Also the share of P's variance between materials and between the videos' background
-    photographs (:func:`vdgns.metrics.variance_share`), per split: ``material_share_<split>``,
+    photographs (:func:`vdgns.evaluation.metrics.variance_share`), per split: ``material_share_<split>``,
     ``background_share_<split>`` in ``probe`` (an encoder that reads the photograph, not the
     motion, has most of its variance between backgrounds)."""
     _require_video(model, "the encoding probe")
@@ -733,7 +707,7 @@ class LinearityResult:
         materials: the K materials (rows and columns of ``r2``).
         r2: ``(K, K)`` the paper's pooled R^2, symmetric, ones on the diagonal.
         r2_centred: ``(K, K)`` the R^2 of the P-dependent part (each particle's predictions
-            centred over the interpolation path, :func:`vdgns.metrics.linearity_scores`).
+            centred over the interpolation path, :func:`vdgns.evaluation.metrics.linearity_scores`).
         mean_encodings: ``(K, P)``.
     """
 
@@ -760,7 +734,7 @@ def linearity(
     endpoints: bool = False,
     split: str = "test",
 ) -> LinearityResult:
-    """:func:`vdgns.metrics.linearity_r2` on ``n_states`` fixed random states of ``split``.
+    """:func:`vdgns.evaluation.metrics.linearity_r2` on ``n_states`` fixed random states of ``split``.
 
     Mean encoding per material over the split's videos; ``n_interp`` encodings between every
     pair (``endpoints=False``: the interior points, the paper's "10 intermediate encodings");
@@ -811,7 +785,7 @@ class FrictionResult:
         encodings: ``(K, P)`` sweep video encodings, video_angle ``(K,)``, points_2d ``(K, 2)``
             projected into the PCA plane of the test videos (reference_points ``(K_t, 2)``,
             reference_material ``(K_t,)``); pc1: the rank correlation of the angle with the
-            sweep videos' first principal component of P (:func:`vdgns.metrics.
+            sweep videos' first principal component of P (:func:`vdgns.evaluation.metrics.
             friction_pc1_correlation`, PC1 of the reference videos); all None for the baseline.
     """
 
@@ -828,7 +802,7 @@ class FrictionResult:
     points_2d: np.ndarray | None = None
     reference_points: np.ndarray | None = None
     reference_material: np.ndarray | None = None
-    pc1: dict | None = None  # :func:`vdgns.metrics.friction_pc1_correlation` (VDGNS)
+    pc1: dict | None = None  # :func:`vdgns.evaluation.metrics.friction_pc1_correlation` (VDGNS)
     ci_low: np.ndarray | None = None
     ci_high: np.ndarray | None = None
 

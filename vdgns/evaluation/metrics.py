@@ -42,7 +42,7 @@ from sklearn.neighbors import KNeighborsClassifier
 from sklearn.pipeline import Pipeline, make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from vdgns.schema import MATERIALS
+from vdgns.data.schema import MATERIALS
 
 __all__ = [
     "MATERIALS",

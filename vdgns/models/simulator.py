@@ -13,9 +13,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
-from vdgns.features import Graph, Stats, node_feature_size
+from vdgns.data.features import Graph, Stats, node_feature_size
+from vdgns.data.schema import MATERIALS
 from vdgns.models import GNS, VideoEncoder
-from vdgns.schema import MATERIALS
 
 LOSSES = ("normalized", "raw")
 #: Variance floor of ``VDGNS(encoding_norm=True)``: P is standardised down to a spread of 1e-4

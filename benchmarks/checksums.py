@@ -1,11 +1,11 @@
-"""``python -m data_gen.checksum_cost [--data data/paper]``: what the integrity checks cost.
+"""``python -m benchmarks.checksums [--data data/paper]``: what the integrity checks cost.
 
 1. Fletcher-32: the training split rewritten twice into a temporary folder, with the layout of
    files made before the filter (contiguous datasets) and with the generator's own
-   (:func:`vdgns.schema.write_trajectory`: chunked, Fletcher-32), then the size of each and the
+   (:func:`vdgns.data.schema.write_trajectory`: chunked, Fletcher-32), then the size of each and the
    time of the reads training makes (:class:`vdgns.data.StateDataset`: a state window of C + 2
    frames, a whole video) and of a whole trajectory's positions (statistics, rollouts).
-2. sha256 verification (:func:`vdgns.schema.verify_files`) of the data folder: the first open
+2. sha256 verification (:func:`vdgns.data.schema.verify_files`) of the data folder: the first open
    (read from disk: the files are evicted from the page cache first, where the OS allows it;
    and from the page cache), then a cached open.
 
@@ -23,7 +23,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from vdgns import schema
+from vdgns.data import schema
 
 
 def rewrite(src: Path, dst: Path, checksums: bool) -> None:
@@ -58,7 +58,7 @@ def read_times(
     paths: list[Path], n_windows: int, n_videos: int, repeats: int
 ) -> list[dict[str, float]]:
     """Best time per read of each file's datasets, the files taking turns in every pass."""
-    from vdgns.data import StateDataset
+    from vdgns.data.dataset import StateDataset
 
     sets = [StateDataset(path) for path in paths]
     rng = np.random.default_rng(0)
@@ -84,7 +84,7 @@ def read_times(
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m data_gen.checksum_cost", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.checksums", description=__doc__)
     p.add_argument("--data", type=Path, default=Path("data/paper"), help="a data folder")
     p.add_argument("--windows", type=int, default=5000, help="state windows read per pass")
     p.add_argument("--videos", type=int, default=500, help="videos read per pass")

@@ -1,10 +1,10 @@
-"""``python -m vdgns.bench [--root data/paper] [--quick]``: where the learner's time goes.
+"""``python -m benchmarks.learner [--root data/paper] [--quick]``: where the learner's time goes.
 
 Measured on the ``paper`` data set (made first with ``python -m data_gen --preset paper`` when
 ``data/paper`` is missing), on real batches of 8 states from :class:`VideoStateDataModule`
 (``make bench``; ``docs/benchmarks.md`` explains every number):
 
-(a) graph construction per state: :func:`vdgns.features.build_graph` (neighbours, features,
+(a) graph construction per state: :func:`vdgns.data.features.build_graph` (neighbours, features,
     normalisation, training noise) on batches of 8 states, and the neighbour search alone;
 (b) training: forward + backward + Adam step of VDGNS (video encoder on 80-frame videos) and of
     the baseline, on prebuilt batches ("compute step"), split into its parts and profiled by op
@@ -17,7 +17,7 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     and the VDGNS step with each beside the baseline's (alone: ``--video-first-layer``);
 (c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
     MPM solver making the same 3 s (300 frames);
-(d) the full evaluation of a paper run (``vdgns.callbacks.default_callbacks("paper")``): timed
+(d) the full evaluation of a paper run (``vdgns.evaluation.callbacks.default_callbacks("paper")``): timed
     with ``--evaluation`` (about an hour on 2 cores), otherwise a marked slot saying how; "not
     available yet" where the callbacks do not exist.
 
@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from data_gen.bench import RESULTS, CpuShare, load_average, machine_info, update_results
+from benchmarks.generation import RESULTS, CpuShare, load_average, machine_info, update_results
 from vdgns.models.sparse import CSR_LABEL
 
 REPO = Path(__file__).resolve().parents[1]
@@ -158,7 +158,7 @@ def real_batches(dm, n: int) -> tuple[list[dict], dict]:
 def bench_appearance(root: Path, batches: int) -> dict:
     """A training batch loaded with the stored videos and with re-rendered ones
     (``data.appearance.kind: random``), interleaved batch for batch, in the main process."""
-    from vdgns.data import VideoStateDataModule
+    from vdgns.data.datamodule import VideoStateDataModule
 
     its = {
         kind: iter(
@@ -187,7 +187,7 @@ def bench_appearance(root: Path, batches: int) -> dict:
 
 def bench_graphs(dm, raws: list[dict], rounds: int) -> dict:
     """Graph construction per state, with training noise, without, and the neighbours alone."""
-    from vdgns.neighbors import radius_graph
+    from vdgns.data.neighbors import radius_graph
 
     stats = dm.stats
     states = sum(len(r["material"]) for r in raws)
@@ -424,7 +424,7 @@ def lightning_fit(model_cls, root: Path, warmup: int, steps: int) -> dict:
     """Steps per second of ``Trainer.fit`` (num_workers=0, no validation, logger or checkpoints)."""
     import lightning as L
 
-    from vdgns.data import VideoStateDataModule
+    from vdgns.data.datamodule import VideoStateDataModule
 
     stamps: list[float] = []
 
@@ -457,7 +457,7 @@ def bench_training(dm, raws: list[dict], shapes: dict, args) -> dict:
     ``shapes``: the mm shapes (m, k, n) whose rate sets the floor, ``{"gns": [...], "video":
     [...]}``; their rate is measured between the rounds of the compute step.
     """
-    from vdgns.modules import VDGNS, Baseline
+    from vdgns.models.simulator import VDGNS, Baseline
 
     batches = [dm.make_batch(r, dm.noise) for r in raws]
     bs = len(raws[0]["material"])
@@ -525,8 +525,8 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
     VDGNS (Table 2 encoder) with each product beside the baseline's step. Dense, sparse and
     baseline run interleaved batch by batch, so all three see the same machine load.
     """
+    from vdgns.models.simulator import VDGNS, Baseline
     from vdgns.models.video_sparse import SPARSE_MAX_DENSITY, first_layer, plan_frames
-    from vdgns.modules import VDGNS, Baseline
 
     videos = [r["video"].reshape(*r["video"].shape[:2], -1) for r in raws]
     plans = [plan_frames(v) for v in videos]
@@ -634,7 +634,7 @@ def test_states(dm, trajectories: Sequence[int]) -> tuple[torch.Tensor, torch.Te
     t0, c = dm.hparams.first_frame, dm.hparams.history
     windows, sizes = [], []
     for k in trajectories:
-        pos = ds.file[ds.names[k]]["position"][t0 - c : t0 + 1]
+        pos = ds.read_positions(k, slice(t0 - c, t0 + 1))
         windows.append(torch.from_numpy(pos).transpose(0, 1))
         sizes.append(pos.shape[1])
     batch = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
@@ -704,7 +704,7 @@ class SteadyModel:
 
 def bench_rollouts(dm, model, args) -> dict:
     """(c) rollout steps per second, single and batched, beside the MPM solver."""
-    from vdgns.rollout import rollout
+    from vdgns.models.rollout import rollout
 
     model.eval()
     steady = SteadyModel(model)
@@ -749,9 +749,9 @@ def bench_evaluation(dm, model, run_it: bool, preset: str = "paper") -> dict:
     ``run_it`` (``--evaluation``): it takes far longer than the rest of the benchmark.
     """
     try:
-        callbacks = importlib.import_module("vdgns.callbacks")
+        callbacks = importlib.import_module("vdgns.evaluation.callbacks")
     except ImportError:
-        return {"available": False, "note": "not available yet (no vdgns.callbacks)"}
+        return {"available": False, "note": "not available yet (no vdgns.evaluation.callbacks)"}
     factory = getattr(callbacks, "default_callbacks", None)
     if factory is None:
         return {"available": False, "note": "not available yet (no default_callbacks)"}
@@ -759,7 +759,7 @@ def bench_evaluation(dm, model, run_it: bool, preset: str = "paper") -> dict:
         return {
             "available": True,
             "ran": False,
-            "note": "not run here: python -m vdgns.bench --evaluation (10-15 min on 2 idle cores)",
+            "note": "not run here: python -m benchmarks.learner --evaluation (10-15 min on 2 idle cores)",
         }
     import lightning as L
 
@@ -951,7 +951,10 @@ def format_report(res: dict) -> str:
             f"{mp['batched_s']:.1f} s"
         )
     e = res["evaluation"]
-    lines += ["", "(d) FULL EVALUATION OF A PAPER RUN (vdgns.callbacks.default_callbacks):"]
+    lines += [
+        "",
+        "(d) FULL EVALUATION OF A PAPER RUN (vdgns.evaluation.callbacks.default_callbacks):",
+    ]
     if e.get("ran"):
         lines.append(
             f"    {e['seconds']:.0f} s in all (Trainer.test, callbacks of preset "
@@ -969,7 +972,7 @@ def format_report(res: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m vdgns.bench",
+        prog="python -m benchmarks.learner",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -1013,8 +1016,8 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> dict:
     """Every measurement; returns the results dictionary."""
-    from vdgns.data import VideoStateDataModule
-    from vdgns.modules import VDGNS
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.models.simulator import VDGNS
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -1085,8 +1088,8 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def run_video_first_layer(args: argparse.Namespace) -> dict:
-    """Only (b'), on the real batches: ``python -m vdgns.bench --video-first-layer``."""
-    from vdgns.data import VideoStateDataModule
+    """Only (b'), on the real batches: ``python -m benchmarks.learner --video-first-layer``."""
+    from vdgns.data.datamodule import VideoStateDataModule
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from vdgns.neighbors import radius_graph
+from vdgns.data.neighbors import radius_graph
 
 
 @dataclass

@@ -113,6 +113,28 @@ def get_run(uri: str, run_id: str):
         ) from None
 
 
+def run_config(uri: str, run) -> dict:
+    """The resolved configuration the run trained with: its ``config.yaml`` artifact (what
+    ``vdgns.fit`` logs, the LightningCLI dump), as a dict with ``data``, ``model``, ``trainer``."""
+    import tempfile
+
+    import mlflow
+    import yaml
+    from mlflow.exceptions import MlflowException
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = client.download_artifacts(run.info.run_id, "config.yaml", tmp)
+            text = Path(path).read_text()
+    except (MlflowException, OSError):
+        raise TrackingError(
+            f"run {run.info.run_id} has no config.yaml artifact (runs made by `python -m "
+            f"vdgns.fit` log one): evaluate a run trained with vdgns.fit"
+        ) from None
+    return yaml.safe_load(text) or {}
+
+
 def latest_run(uri: str, experiment: str, model: str | None = None, finished_only: bool = False):
     """The most recent run of ``experiment`` (of ``model`` if given), or None."""
     import mlflow
@@ -168,7 +190,7 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
     """The model of a Lightning checkpoint of ``vdgns.fit``, checked against the run's tag."""
     import torch
 
-    from vdgns.modules import MODELS
+    from vdgns.models.simulator import MODELS
 
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)

@@ -1,4 +1,4 @@
-"""``python -m vdgns.bench_gpu`` (``make bench-gpu``): the GPU check, beside the CPU.
+"""``python -m benchmarks.gpu`` (``make bench-gpu``): the GPU check, beside the CPU.
 
 On a CUDA machine: makes the tiny data set with Taichi on CUDA (and says whether Taichi really
 ran there: it falls back to the CPU with only a warning), trains VDGNS and the baseline for a few
@@ -45,8 +45,8 @@ def train_speed(model_name: str, root: Path, accelerator: str, steps: int) -> fl
     """Optimiser steps per second (after 10 warm-up steps) of ``model_name`` on ``accelerator``."""
     import lightning as L
 
-    from vdgns.data import VideoStateDataModule
-    from vdgns.modules import MODELS
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.models.simulator import MODELS
 
     times: list[float] = []
 
@@ -75,9 +75,9 @@ def train_speed(model_name: str, root: Path, accelerator: str, steps: int) -> fl
 
 def rollout_speed(root: Path, device: str, steps: int = 300) -> float:
     """Rollout steps per second of all test trajectories at once (an untrained VDGNS)."""
-    from vdgns.data import VideoStateDataModule
-    from vdgns.modules import VDGNS
-    from vdgns.rollout import rollout
+    from vdgns.data.datamodule import VideoStateDataModule
+    from vdgns.models.rollout import rollout
+    from vdgns.models.simulator import VDGNS
 
     dm = VideoStateDataModule(root=str(root))
     ds = dm.dataset("test")
@@ -104,7 +104,7 @@ def rollout_speed(root: Path, device: str, steps: int = 300) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m vdgns.bench_gpu", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu", description=__doc__)
     p.add_argument("--gpu-steps", type=int, default=300)
     p.add_argument("--cpu-steps", type=int, default=40)
     args = p.parse_args(argv)

@@ -1,6 +1,6 @@
 """Lightning callbacks that compute the paper's Results and log them to MLflow.
 
-One callback per result; each calls one function of :mod:`vdgns.evaluation` on the data
+One callback per result; each calls one function of :mod:`vdgns.evaluation.studies` on the data
 module's datasets (not the sharded test loop), only on global rank zero, at ``on_test_end``
 (``vdgns.fit`` tests the best checkpoint at the end, ``vdgns.evaluate`` re-tests a run) and,
 with ``every_n_epochs=n``, also after every n-th validation during fit. Results go to the
@@ -46,7 +46,7 @@ JSON per result, ``<key>.json``. Repeated evaluations (``every_n_epochs``) overw
 JSON schemas (numbers are floats, NaN where undefined, e.g. a std of one sample; materials in
 paper order, only those present; MSE in raw units, box units per frame^2, not x 1e-8):
 
-* ``one_step.json`` - :func:`vdgns.metrics.one_step_mse_table` plus the model name::
+* ``one_step.json`` - :func:`vdgns.evaluation.metrics.one_step_mse_table` plus the model name::
 
     {"model": "vdgns" | "baseline",
      "<material>": {"mean": float, "std": float, "ci_low": float, "ci_high": float,
@@ -69,7 +69,7 @@ paper order, only those present; MSE in raw units, box units per frame^2, not x 
 
   W1 (box units) per time; diverged rollouts are counted, never averaged; ``ci_low`` ..
   ``ci_high``: 95 % interval of the mean from a bootstrap over the rollouts (trajectories).
-  ``walls``: the integrator's walls (:func:`vdgns.rollout.wall_boundary`); ``outside``: the
+  ``walls``: the integrator's walls (:func:`vdgns.models.rollout.wall_boundary`); ``outside``: the
   fraction of particles outside the box, ``height_error``: mean predicted minus mean true
   height (box units), per time (non-finite rollouts left out).
 * ``noise.json``: ``{"model", "levels": [L], "mse": {m: [L]}, "increase": {m: [L] (%)},
@@ -83,12 +83,12 @@ paper order, only those present; MSE in raw units, box units per frame^2, not x 
 * ``linearity.json`` (VDGNS): ``{"model", "materials": [K], "r2": [[K] x K], "r2_min",
   "r2_mean", "r2_centred": [[K] x K], "r2_centred_min", "r2_centred_mean", "n_interp",
   "endpoints", "n_states", "mean_encodings": [[P] x K]}``; ``r2``: the paper's pooled R^2,
-  ``r2_centred``: the R^2 of the P-dependent part (:func:`vdgns.metrics.linearity_scores`).
+  ``r2_centred``: the R^2 of the P-dependent part (:func:`vdgns.evaluation.metrics.linearity_scores`).
 * ``friction.json``: ``{"model", "angles": [A] (deg), "mean": [A], "std": [A], "ci_low": [A],
   "ci_high": [A], "ci95": [A], "count": [A]}`` (the interval: a bootstrap over each angle's
   trajectories) plus, VDGNS, ``"video_angles": [K]``, ``"encodings": [[P] x K]``,
   ``"points_2d": [[2] x K]`` (in the test videos' PCA plane) and ``"pc1"``:
-  :func:`vdgns.metrics.friction_pc1_correlation` (``pc1 [K]``, ``rho``, ``p``, ``rho_own``,
+  :func:`vdgns.evaluation.metrics.friction_pc1_correlation` (``pc1 [K]``, ``rho``, ``p``, ``rho_own``,
   ``p_own``, ``reference_pc1 {m: float}``, ``reference_pc1_std``, ``explained_variance``).
   The baseline is fed the sand one-hot at every angle.
 * ``encoding.json`` (VDGNS): ``{"model", "fit_split": "train", "eval_split": "test",
@@ -115,13 +115,13 @@ import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_warn
 
-from vdgns import evaluation, metrics, plots
-from vdgns.evaluation import MAX_NODES, NOISE_LEVELS, VIDEO_LENGTHS
-from vdgns.rollout import WALLS
+from vdgns.evaluation import metrics, plots, studies
+from vdgns.evaluation.studies import MAX_NODES, NOISE_LEVELS, VIDEO_LENGTHS
+from vdgns.models.rollout import WALLS
 
 #: Splits whose videos the latent-space callbacks can encode (the sweep holds one material).
 VIDEO_SPLITS = ("test", "train")
-#: The :func:`vdgns.metrics.encoding_probe` numbers :class:`EncodingProbe` logs as
+#: The :func:`vdgns.evaluation.metrics.encoding_probe` numbers :class:`EncodingProbe` logs as
 #: ``eval/encoding/<name>`` (and ``vdgns.compare`` shows).
 ENCODING_METRICS = (
     "linear_acc_test",
@@ -229,7 +229,7 @@ class EvaluationCallback(Callback):
     """Computes one paper result at the end of testing (and every n epochs), logs it on rank 0.
 
     Subclasses set :attr:`key` (the JSON / figure name) and implement :meth:`compute` (numbers
-    from :mod:`vdgns.evaluation`), :meth:`write` (log it) and, for a Figure 1 panel, :meth:`panel`.
+    from :mod:`vdgns.evaluation.studies`), :meth:`write` (log it) and, for a Figure 1 panel, :meth:`panel`.
 
     Args:
         every_n_epochs: also evaluate after every n-th validation during fit; None: only at
@@ -328,7 +328,7 @@ def _split_suffix(split: str) -> tuple[str, str]:
 
 class _StateSampled(EvaluationCallback):
     """A callback over every ``state_stride``-th state of a split, paired with videos by ``seed``,
-    ``max_nodes`` particles per forward pass; ``function`` is the :mod:`vdgns.evaluation`
+    ``max_nodes`` particles per forward pass; ``function`` is the :mod:`vdgns.evaluation.studies`
     function that does the work."""
 
     function: Any
@@ -364,7 +364,7 @@ class OneStepMSE(_StateSampled):
 
     key = "one_step"
 
-    function = staticmethod(evaluation.one_step)
+    function = staticmethod(studies.one_step)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         table = result.table()
@@ -410,7 +410,7 @@ class Rollout(EvaluationCallback):
             drifts; non-finite or collapsed ones always stop).
         walls: the MPM solver's walls in the integrator: a particle that a predicted step puts
             beyond a wall goes back on it, its velocity into the wall removed
-            (:func:`vdgns.rollout.wall_boundary`); ``false``: the bare integrator.
+            (:func:`vdgns.models.rollout.wall_boundary`); ``false``: the bare integrator.
         seed: seed of the video choice.
 
     Logs beside W1, per material: the fraction of particles outside the box and the mean
@@ -448,8 +448,8 @@ class Rollout(EvaluationCallback):
         )
         self.band, self.max_error, self.escape, self.seed = band, max_error, escape, seed
 
-    def compute(self, trainer, pl_module) -> evaluation.RolloutResult:
-        return evaluation.rollouts(
+    def compute(self, trainer, pl_module) -> studies.RolloutResult:
+        return studies.rollouts(
             pl_module,
             trainer.datamodule,
             start=self.start,
@@ -556,8 +556,8 @@ class NoiseRobustness(EvaluationCallback):
         self.levels, self.state_stride = tuple(float(x) for x in levels), state_stride
         self.seed, self.max_nodes = seed, max_nodes
 
-    def compute(self, trainer, pl_module) -> evaluation.NoiseResult:
-        return evaluation.noise_robustness(
+    def compute(self, trainer, pl_module) -> studies.NoiseResult:
+        return studies.noise_robustness(
             pl_module,
             trainer.datamodule,
             levels=self.levels,
@@ -613,8 +613,8 @@ class LatentSpace(EvaluationCallback):
         self.split, self.suffix = _split_suffix(split)
         self.key = f"{type(self).key}{self.suffix}"
 
-    def compute(self, trainer, pl_module) -> evaluation.LatentResult:
-        return evaluation.latent_space(
+    def compute(self, trainer, pl_module) -> studies.LatentResult:
+        return studies.latent_space(
             pl_module,
             trainer.datamodule,
             split=self.split,
@@ -678,8 +678,8 @@ class Silhouette(EvaluationCallback):
         self.split, self.suffix = _split_suffix(split)
         self.key = f"{type(self).key}{self.suffix}"
 
-    def compute(self, trainer, pl_module) -> evaluation.SilhouetteResult:
-        return evaluation.silhouette_vs_length(
+    def compute(self, trainer, pl_module) -> studies.SilhouetteResult:
+        return studies.silhouette_vs_length(
             pl_module, trainer.datamodule, self.lengths, split=self.split
         )
 
@@ -708,7 +708,7 @@ class EncodingProbe(EvaluationCallback):
 
     Encodes the training and the test videos, fits a linear probe (logistic regression on
     standardised P) and a k-NN vote on the training videos' P and scores both on the test
-    videos' (:func:`vdgns.evaluation.encoding_probe`); also the silhouettes of both sets.
+    videos' (:func:`vdgns.evaluation.studies.encoding_probe`); also the silhouettes of both sets.
 
     Args:
         k: neighbours of the k-NN vote.
@@ -724,8 +724,8 @@ class EncodingProbe(EvaluationCallback):
             raise ValueError(f"EncodingProbe: k={k} must be >= 1 and C={C} positive")
         self.k, self.C = int(k), float(C)
 
-    def compute(self, trainer, pl_module) -> evaluation.EncodingProbeResult:
-        return evaluation.encoding_probe(pl_module, trainer.datamodule, k=self.k, C=self.C)
+    def compute(self, trainer, pl_module) -> studies.EncodingProbeResult:
+        return studies.encoding_probe(pl_module, trainer.datamodule, k=self.k, C=self.C)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         p = result.probe
@@ -791,8 +791,8 @@ class Linearity(EvaluationCallback):
             seed,
         )
 
-    def compute(self, trainer, pl_module) -> evaluation.LinearityResult:
-        return evaluation.linearity(
+    def compute(self, trainer, pl_module) -> studies.LinearityResult:
+        return studies.linearity(
             pl_module,
             trainer.datamodule,
             n_interp=self.n_interp,
@@ -843,7 +843,7 @@ class FrictionSweep(_StateSampled):
 
     key = "friction"
 
-    function = staticmethod(evaluation.friction_sweep)
+    function = staticmethod(studies.friction_sweep)
 
     def write(self, sink, result, trainer, pl_module) -> None:
         for i in range(len(result.angles)):

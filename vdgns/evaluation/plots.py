@@ -1,6 +1,6 @@
 """Figures of the paper (Figure 1's six panels, rollout frames, rollout GIFs) from metric numbers.
 
-Each panel function takes the numbers made by :mod:`vdgns.metrics`, draws on ``ax`` when given
+Each panel function takes the numbers made by :mod:`vdgns.evaluation.metrics`, draws on ``ax`` when given
 (else on a new figure) and returns the :class:`~matplotlib.figure.Figure`; callers log it
 (``mlflow.log_figure``). Figures are built with :class:`~matplotlib.figure.Figure` on an Agg
 canvas, never through pyplot: nothing global is switched and no figure is left open.
@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from PIL import Image, ImageDraw
 
-from vdgns.metrics import MATERIALS, kde_grid, kde_levels, material_name
+from vdgns.evaluation.metrics import MATERIALS, kde_grid, kde_levels, material_name
 
 __all__ = [
     "MATERIAL_COLOURS",
@@ -96,7 +96,7 @@ def _style_legend(ax: Axes, materials: Sequence[str], models: Sequence[str]) -> 
 def plot_noise_robustness(increase: Mapping[str, Any], ax: Axes | None = None) -> Figure:
     """Top-left: % increase of one-step MSE vs evaluation noise, one line per material.
 
-    ``increase`` is :func:`vdgns.metrics.noise_increase`'s ``{material: {level: %}}``, or
+    ``increase`` is :func:`vdgns.evaluation.metrics.noise_increase`'s ``{material: {level: %}}``, or
     ``{model_name: {material: {level: %}}}`` for several models (solid, dashed, ...).
     """
     fig, ax = _axes(ax)
@@ -135,7 +135,7 @@ def plot_rollout_error(
 
     Args:
         summaries: ``{model_name: summary}`` with summaries from
-            :func:`vdgns.metrics.summarise_rollouts` (one summary alone is accepted too).
+            :func:`vdgns.evaluation.metrics.summarise_rollouts` (one summary alone is accepted too).
         time: ``(T,)`` time of each frame in seconds.
         band: "std" (mean +- sample std across rollouts), "ci95" (the 95 % interval of the
             mean, ``ci_low`` .. ``ci_high`` of the summary, else mean +- ``ci95``) or "none".
@@ -194,7 +194,7 @@ def plot_latent_kde(
 ) -> Figure:
     """Top-right: KDE per material of the 2-D (PCA) encodings; the ``quantile`` contour thick.
 
-    Per material: the region inside the 85 % contour (see :func:`vdgns.metrics.kde_levels`)
+    Per material: the region inside the 85 % contour (see :func:`vdgns.evaluation.metrics.kde_levels`)
     lightly filled, thin contours at higher densities and the 85 % contour thick. A material
     whose points admit no 2-D KDE (< 3 points, or on a line) is drawn as points only.
 
@@ -254,7 +254,7 @@ def plot_silhouette(
 ) -> Figure:
     """Bottom-left: silhouette score vs video length in seconds (``frames / fps``).
 
-    ``by_length`` is :func:`vdgns.metrics.silhouette_by_length`'s ``{frames: score}``, or
+    ``by_length`` is :func:`vdgns.evaluation.metrics.silhouette_by_length`'s ``{frames: score}``, or
     ``{model_name: {frames: score}}`` for several models.
     """
     fig, ax = _axes(ax)
@@ -284,9 +284,9 @@ def plot_linearity(
     labels: Sequence[str] | None = None,
     r2_centred: np.ndarray | None = None,
 ) -> Figure:
-    """Bottom-middle: ``(K, K)`` R^2 heat map of :func:`vdgns.metrics.linearity_r2`, annotated.
+    """Bottom-middle: ``(K, K)`` R^2 heat map of :func:`vdgns.evaluation.metrics.linearity_r2`, annotated.
 
-    With ``r2_centred`` (the R^2 of the P-dependent part, :func:`vdgns.metrics.
+    With ``r2_centred`` (the R^2 of the P-dependent part, :func:`vdgns.evaluation.metrics.
     linearity_scores`) the map is split: the paper's pooled R^2 above the diagonal, the centred
     one below it (both matrices are symmetric). Colours are clipped at 0; the numbers are not.
     """
@@ -571,7 +571,7 @@ def plot_rollout_diagnostics(
     particles outside the box and the mean height error (predicted minus true mean y).
 
     Args:
-        summary: the W1 summary of :func:`vdgns.metrics.summarise_rollouts`.
+        summary: the W1 summary of :func:`vdgns.evaluation.metrics.summarise_rollouts`.
         diagnostics: ``{"outside": summary, "height_error": summary}`` of the same rollouts.
         time: ``(T,)`` time of each frame in seconds.
     """
