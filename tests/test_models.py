@@ -77,9 +77,9 @@ def test_gns_configurable() -> None:
         node_in=6,
         edge_in=2,
         out_features=3,
-        latent=16,
-        hidden=8,
-        n_hidden=2,
+        latent_size=16,
+        hidden_size=8,
+        hidden_layers=2,
         message_passing_steps=5,
         activation="gelu",
     )
@@ -224,7 +224,9 @@ def test_reset_parameters_redraws() -> None:
 
 
 def test_gns_flops_hand_count() -> None:
-    model = GNS(node_in=3, edge_in=2, out_features=2, latent=4, hidden=5, message_passing_steps=2)
+    model = GNS(
+        node_in=3, edge_in=2, out_features=2, latent_size=4, hidden_size=5, message_passing_steps=2
+    )
     n, e = 6, 10
     node_enc = 2 * n * (3 * 5 + 5 * 4)
     edge_enc = 2 * e * (2 * 5 + 5 * 4)
@@ -241,7 +243,14 @@ def test_gns_flops_hand_count() -> None:
     edge_enc = 2 * e * (2 * 5)
     assert model.computed_flops(n, e) == node_enc + edge_enc + 2 * block + decoder
     # Plain (per-block residual): split first layer, last layer on the edges.
-    model = GNS(node_in=3, edge_in=2, latent=4, hidden=5, message_passing_steps=2, residual="block")
+    model = GNS(
+        node_in=3,
+        edge_in=2,
+        latent_size=4,
+        hidden_size=5,
+        message_passing_steps=2,
+        residual="block",
+    )
     assert not model.factored
     block = 2 * (e + 2 * n) * (4 * 5) + 2 * e * (5 * 4) + node_mlp
     edge_enc = 2 * e * (2 * 5 + 5 * 4)
@@ -251,7 +260,8 @@ def test_gns_flops_hand_count() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{}, {"n_hidden": 2}, {"hidden": [6, 5]}, {"residual": "none"}, {"latent": 5}]
+    "kwargs",
+    [{}, {"hidden_layers": 2}, {"hidden_size": [6, 5]}, {"residual": "none"}, {"latent_size": 5}],
 )
 def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
     """The factored processor is the same function as the plain one, gradients included."""
@@ -273,7 +283,7 @@ def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
 def test_plain_path_when_not_factorable() -> None:
     assert not GNS(layer_norm=True).factored
     assert not GNS(residual="block").factored
-    assert not GNS(n_hidden=0).factored
+    assert not GNS(hidden_layers=0).factored
 
 
 # --- Video encoder -------------------------------------------------------------------------

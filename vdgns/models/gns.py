@@ -215,9 +215,9 @@ class GNS(nn.Module):
         node_in: node feature size (14: 3 velocities x 2, 4 wall distances, P = 4).
         edge_in: edge feature size (3: ``[|d|, d_x, d_y]``).
         out_features: output size (2: the acceleration).
-        latent: node and edge latent size (48).
-        hidden: hidden layer size of every MLP (48), or a list of sizes.
-        n_hidden: number of hidden layers when ``hidden`` is an int (1).
+        latent_size: node and edge latent size (48).
+        hidden_size: hidden layer size of every MLP (48), or a list of sizes.
+        hidden_layers: number of hidden layers when ``hidden_size`` is an int (1).
         message_passing_steps: :math:`M` (3).
         activation: ``"tanh"`` (paper), ``"relu"``, ``"silu"`` or ``"gelu"``.
         layer_norm: LayerNorm on the outputs of the encoder and processor MLPs (DeepMind; the
@@ -234,9 +234,9 @@ class GNS(nn.Module):
         node_in: int = 14,
         edge_in: int = 3,
         out_features: int = 2,
-        latent: int = 48,
-        hidden: int | list[int] = 48,
-        n_hidden: int = 1,
+        latent_size: int = 48,
+        hidden_size: int | list[int] = 48,
+        hidden_layers: int = 1,
         message_passing_steps: int = 3,
         activation: str = "tanh",
         layer_norm: bool = False,
@@ -250,12 +250,12 @@ class GNS(nn.Module):
         self.node_in = node_in
         self.edge_in = edge_in
         self.out_features = out_features
-        self.latent = latent
+        latent = self.latent = latent_size
         self.residual = residual
         #: message passing through CSR products: True, False, or None (on the CPU for graphs of
         #: at least vdgns.models.sparse.SPARSE_MIN_EDGES edges; the same numbers either way)
         self.sparse: bool | None = None
-        mlp = dict(hidden=hidden, n_hidden=n_hidden, activation=activation)
+        mlp = dict(hidden=hidden_size, n_hidden=hidden_layers, activation=activation)
         self.node_encoder = MLP(node_in, out_features=latent, layer_norm=layer_norm, **mlp)
         self.edge_encoder = MLP(edge_in, out_features=latent, layer_norm=layer_norm, **mlp)
         self.processor = nn.ModuleList(

@@ -133,17 +133,7 @@ class Simulator(L.LightningModule):
             )
         gns = gns if isinstance(gns, GNSConfig) else GNSConfig(**gns)
         self.save_hyperparameters(logger=False)
-        self.gns = GNS(
-            node_in=node_feature_size(history) + encoding_dim,
-            edge_in=3,
-            latent=gns.latent_size,
-            hidden=gns.hidden_size,
-            n_hidden=gns.hidden_layers,
-            message_passing_steps=gns.message_passing_steps,
-            activation=gns.activation,
-            layer_norm=gns.layer_norm,
-            residual=gns.residual,
-        )
+        self.gns = GNS(node_in=node_feature_size(history) + encoding_dim, edge_in=3, **asdict(gns))
         # normalisation statistics travel with the weights, so a checkpoint or an MLflow model
         # simulates without its data set; filled from the data module at the first fit/test
         for name, shape in (("vel", 2), ("acc", 2), ("edge", 3), ("wall", 4)):
