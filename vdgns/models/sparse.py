@@ -41,9 +41,8 @@ __all__ = [
 ]
 
 
-#: Below this many edges the plain ops are faster (fixed costs of the CSR products): measured on
-#: a 2-core CPU, a GNS forward on 2.8k edges took 2.7 ms with them against 2.2 ms without, on
-#: 6.6k edges 5.7 against 6.8 ms, on 46k edges (a training batch) 30 against 42 ms.
+#: Below this many edges the plain ops are faster (the CSR products have fixed costs); the
+#: measurement is in docs/benchmarks.md, "Where CSR message passing pays".
 SPARSE_MIN_EDGES = 4096
 
 
