@@ -15,6 +15,8 @@ from data_gen.config import apply_overrides, load_preset  # noqa: E402
 from data_gen.generate import generate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+#: The configuration files the tests pass to the commands.
+CONF = Path(__file__).resolve().parent / "conf"
 
 
 def tiny_config(out: Path, *overrides: str) -> dict:
@@ -37,15 +39,7 @@ FAKE_MSE = {
 
 
 #: The evaluation callbacks that make the JSON ``vdgns.compare`` reads, sized for a second.
-EVALUATION = """
-trainer:
-  callbacks:
-    - class_path: vdgns.evaluation.callbacks.OneStepMSE
-      init_args: {state_stride: 60}
-    - class_path: vdgns.evaluation.callbacks.Rollout
-      init_args: {steps: 4, max_trajectories: 4, n_animations: 1, gif_stride: 2}
-    - class_path: vdgns.evaluation.callbacks.Figure1
-"""
+EVALUATION = CONF / "evaluation.yaml"
 
 
 def fit_run(model: str, data: Path, root: Path, *extra: str, evaluate: bool = True) -> str:
@@ -55,13 +49,11 @@ def fit_run(model: str, data: Path, root: Path, *extra: str, evaluate: bool = Tr
     """
     from vdgns import fit
 
-    config = root / "evaluation.yaml"
-    config.write_text(EVALUATION)
     return fit.main(
         [
             "--model", model,
             "--preset", "tiny",
-            *(["--config", str(config)] if evaluate else ["--evaluate", "false"]),
+            *(["--config", str(EVALUATION)] if evaluate else ["--evaluate", "false"]),
             "--data.root", str(data),
             "--mlflow.tracking_uri", f"sqlite:///{root}/mlflow.db",
             "--checkpoint_dir", str(root / "checkpoints"),
@@ -139,6 +131,26 @@ def make_tiny_runs(tiny_data: Path, tmp_path_factory) -> dict:
 def tiny_runs(tiny_data, tmp_path_factory) -> dict:
     """Real tiny ``vdgns.fit`` runs in one MLflow store, see :func:`make_tiny_runs`."""
     return make_tiny_runs(tiny_data, tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_data):
+    """The tiny data set's ``VideoStateDataModule`` (batches of 8), set up for fitting."""
+    from vdgns.data.datamodule import VideoStateDataModule
+
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    dm.setup("fit")
+    return dm
+
+
+def batches(dm, loader, n):
+    """The first ``n`` batches ``loader`` gives."""
+    out = []
+    for i, raw in enumerate(loader):
+        if i == n:
+            break
+        out.append(raw)
+    return out
 
 
 def trained_briefly(cls, dm, steps: int = 8):

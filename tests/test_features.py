@@ -1,0 +1,114 @@
+"""Graph features on the real tiny data set: ``build_graph`` with Gaussian and random-walk
+noise (``NoiseConfig``, the target corrected), the normalisation, and the torch features
+against the numpy ones the statistics are computed with."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from vdgns.data.dataset import collate
+from vdgns.data.features import NoiseConfig, build_graph
+from vdgns.data.statistics import edge_attributes_np
+from vdgns.models import semi_implicit_euler
+
+
+def test_random_walk_noise_corrects_the_target(dm):
+    ds = dm.dataset("train")
+    raw = collate([ds[i * ds.n_traj] for i in range(4)])
+    noise = NoiseConfig(kind="random_walk", random_walk_std=1e-3)
+    g = build_graph(
+        raw["window"],
+        raw["batch"],
+        dm.stats,
+        raw["target"],
+        noise,
+        torch.Generator().manual_seed(0),
+    )
+    # DeepMind's correction: integrating the corrected target from the noisy state moves each
+    # particle by its true displacement x_{t+1} - x_t (the target is x_{t+1} + noise of x_t)
+    nxt, _ = semi_implicit_euler(g.position, g.velocity, g.target)
+    w = raw["window"]
+    true_step = (w[:, -1] - w[:, -2]) + raw["target"]
+    torch.testing.assert_close(nxt - g.position, true_step, atol=1e-6, rtol=0)
+    assert not torch.allclose(g.position, raw["window"][:, -1])
+
+
+def test_random_walk_noise_is_deepminds(dm):
+    """Sanchez-Gonzalez et al.: a random walk on the C velocities (per-step std std / sqrt(C)),
+    integrated into the positions from zero noise at the oldest one, and the target corrected."""
+    n, c, std = 40_000, 3, 1e-3
+    # particles at rest, 1 box apart (no edges but self-loops): every input velocity is pure noise
+    # (float64: float32 would round the noise away at coordinates up to 4e4)
+    base = torch.stack(
+        [torch.arange(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)], 1
+    )
+    window = base[:, None].repeat(1, c + 1, 1)
+    noise = NoiseConfig(kind="random_walk", random_walk_std=std)
+    stats = dm.stats
+    g = build_graph(
+        window,
+        torch.zeros(n, dtype=torch.long),
+        stats,
+        torch.zeros(n, 2, dtype=torch.float64),
+        noise,
+        torch.Generator().manual_seed(0),
+    )
+    vel = (g.x[:, : 2 * c].view(n, c, 2) * stats.vel_std + stats.vel_mean).double()  # newest first
+    for j in range(c):  # slot k = c - j counted from the oldest: variance k std^2 / C
+        expected = std * ((c - j) / c) ** 0.5
+        assert abs(vel[:, j].std().item() / expected - 1) < 0.02, (j, vel[:, j].std().item())
+    # a walk, not independent draws: the newest and the oldest velocity share the first step
+    cov = (vel[:, 0] * vel[:, c - 1]).mean().item()
+    assert abs(cov / (std**2 / c) - 1) < 0.05
+    # the last position's noise: sum over the C velocities of the walk, variance std^2/C sum k^2
+    pos_noise = (g.position - base).double()
+    expected_var = std**2 / c * sum(k * k for k in range(1, c + 1))
+    assert abs(pos_noise.var().item() / expected_var - 1) < 0.03
+    # the corrected target undoes the velocity noise: the step it integrates to from the noisy
+    # state is the true one, x_{t+1} - x_t = 0 (the target is x_{t+1} plus the noise of x_t)
+    nxt, new_velocity = semi_implicit_euler(g.position, g.velocity, g.target)
+    torch.testing.assert_close(new_velocity, torch.zeros_like(base), atol=1e-10, rtol=0)
+    torch.testing.assert_close(nxt, g.position, atol=1e-10, rtol=0)
+    torch.testing.assert_close(g.velocity, vel[:, 0], atol=1e-9, rtol=1e-5)
+
+
+def test_gaussian_noise_with_corrected_target(dm):
+    """``correct_target``: the paper's velocity noise, the target corrected so that the step
+    integrated from the noisy velocity is the true one; off (the paper's), the target is clean."""
+    ds = dm.dataset("train")
+    raw = collate([ds[i * ds.n_traj] for i in range(4)])
+    w = raw["window"]
+    true_step = (w[:, -1] - w[:, -2]) + raw["target"]
+    for correct in (True, False):
+        noise = NoiseConfig(kind="gaussian", correct_target=correct)
+        g = build_graph(
+            w, raw["batch"], dm.stats, raw["target"], noise, torch.Generator().manual_seed(0)
+        )
+        assert not torch.allclose(g.velocity, w[:, -1] - w[:, -2])  # the velocity is noisy
+        nxt, _ = semi_implicit_euler(g.position, g.velocity, g.target)
+        if correct:
+            torch.testing.assert_close(nxt - g.position, true_step, atol=1e-6, rtol=0)
+        else:
+            assert torch.equal(g.target, raw["target"])
+    assert NoiseConfig(correct_target=True).scaled(0.5).correct_target
+
+
+def test_normalisation(dm):
+    stats = dm.stats
+    a = torch.randn(100, 2) * 1e-3
+    torch.testing.assert_close(stats.denormalise_acc(stats.normalise_acc(a)), a)
+    # z-scored features of clean training states have mean ~0 and std ~1
+    ds = dm.dataset("train")
+    idx = np.random.default_rng(0).choice(len(ds), 64, replace=False)
+    raw = collate([ds[int(i) * ds.n_traj] for i in idx])
+    g = build_graph(raw["window"], raw["batch"], stats, raw["target"])
+    feats = torch.cat([g.x[:, :6].reshape(-1, 2)])
+    assert feats.mean(0).abs().max() < 0.5 and (feats.std(0) - 1).abs().max() < 0.5
+    e = g.edge_attr
+    assert e.mean(0).abs().max() < 0.3 and (e.std(0) - 1).abs().max() < 0.3
+    # the torch edge features equal the numpy ones the statistics were computed with
+    pos = raw["window"][raw["batch"] == 0, -1].double().numpy()
+    ref = edge_attributes_np(pos, stats.radius)
+    ours = (g.edge_attr[: len(ref)] * stats.edge_std + stats.edge_mean).double().numpy()
+    np.testing.assert_allclose(np.sort(ours[:, 0]), np.sort(ref[:, 0]), atol=1e-5)

@@ -1,0 +1,160 @@
+"""The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
+its gradients, ``material_balance``, ``encoding_norm``, models pickled before the newer
+options, and a few hundred training steps lowering the loss."""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import bare_trainer
+from vdgns.data.datamodule import VideoStateDataModule
+from vdgns.data.dataset import collate
+from vdgns.models.simulator import VDGNS, Baseline
+
+
+def test_gradients_reach_the_video_encoder(dm):
+    model = VDGNS()
+    model.set_stats(dm.stats)
+    raw = next(iter(dm.train_dataloader()))
+    batch = dm.make_batch(raw, dm.noise)
+    loss, mse = model.model_step(batch)
+    loss.backward()
+    grads = [p.grad for p in model.video_encoder.parameters()]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)
+    assert mse.shape == (batch.num_states,) and torch.isfinite(mse).all()
+
+
+def test_baseline_needs_no_video(dm):
+    model = Baseline()
+    model.set_stats(dm.stats)
+    raw = next(iter(dm.val_dataloader()))
+    raw["video"] = torch.empty(0)
+    batch = dm.make_batch(raw)
+    loss, _ = model.model_step(batch)
+    assert torch.isfinite(loss)
+    enc = model.physical_encoding(batch)
+    assert torch.equal(enc.argmax(1), batch.material) and enc.shape[1] == 4
+    assert not hasattr(model, "video_encoder")
+
+
+def test_material_balance_weights_each_material_by_its_scale(tiny_data, tmp_path):
+    """``model.material_balance: 1``: every material's squared error is divided by its own mean
+    squared target (weights averaging 1 over the training states); the weights are computed
+    from the training split at the first fit, saved in the checkpoint, and kept on reload."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    dm.setup("fit")
+    scale, count = dm.material_target_scale()
+    # the same moments computed the plain way, from the states the data module trains on
+    ds = dm.dataset("train")
+    z2 = [[] for _ in range(4)]
+    for i in range(len(ds)):
+        k, t = ds.state(i)
+        w = ds.read_window(k, t).astype(np.float64)
+        acc = w[-1] - 2 * w[-2] + w[-3]
+        z = (acc - dm.stats.acc_mean.double().numpy()) / dm.stats.acc_std.double().numpy()
+        z2[ds.material_index[k]].append(np.square(z))
+    plain = [np.concatenate(v).mean() for v in z2]
+    np.testing.assert_allclose(scale.numpy(), plain, rtol=1e-9)
+    assert count.tolist() == (np.bincount(ds.material_index, minlength=4) * len(ds.frames)).tolist()
+
+    model = Baseline(lr=1e-3, material_balance=1.0)
+    trainer = bare_trainer(2)
+    trainer.fit(model, datamodule=dm)
+    w = model.material_weight.double()
+    np.testing.assert_allclose((w * count).sum() / count.sum(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose((w * scale).numpy(), (w * scale)[0].item(), rtol=1e-5)
+    assert w.max() / w.min() > 3  # the materials' scales differ, so must their weights
+
+    # the loss is the weighted mean of the squared z-scored errors
+    batch = dm.make_batch(
+        collate([ds[i * ds.n_traj + 1] for i in range(0, len(ds), 97)]), stats=model.stats
+    )
+    loss, _ = model.model_step(batch)
+    with torch.no_grad():
+        pred = model.predict_normalized(batch.graph, model.physical_encoding(batch))
+        sq = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2)
+        manual = (sq * model.material_weight[batch.material[batch.graph.batch]][:, None]).mean()
+    assert abs(loss.item() - manual.item()) < 1e-6 * manual.item()
+
+    path = tmp_path / "balanced.ckpt"
+    trainer.save_checkpoint(path)
+    again = Baseline.load_from_checkpoint(path, weights_only=False)
+    assert torch.equal(again.material_weight, model.material_weight)
+    assert "material_weight" not in Baseline().state_dict()  # the pooled loss keeps its keys
+    with pytest.raises(ValueError, match="material_balance"):
+        Baseline(material_balance=-1.0)
+
+
+def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
+    """``model.encoding_norm``: in training P has mean 0 and std 1 over the batch's videos
+    whatever the encoder outputs; in evaluation the running statistics apply (a lone video
+    gets the same P alone as in a batch); checkpoints keep it; without it the keys are the
+    paper's."""
+    L.seed_everything(0)
+    model = VDGNS(encoding_norm=True)
+    raw = next(iter(dm.train_dataloader()))
+    video = raw["video"]
+    model.train()
+    p = model.encode_video(video)
+    assert torch.allclose(p.mean(0), torch.zeros(4), atol=1e-5)
+    assert torch.allclose(p.std(0, unbiased=False), torch.ones(4), atol=5e-3)
+    assert model.encoding_norm.num_batches_tracked.item() == 1
+    model.encode_video(video[:1])  # a lone video in training: running statistics, no update
+    assert model.encoding_norm.num_batches_tracked.item() == 1
+    model.eval()
+    with torch.no_grad():
+        together = model.encode_video(video)
+        alone = torch.cat([model.encode_video(video[i : i + 1]) for i in range(len(video))])
+    torch.testing.assert_close(together, alone, rtol=1e-4, atol=1e-5)
+    raw_p = model.video_encoder(video)
+    assert raw_p.std(0).max() < 0.5  # the encoder's own P is small; the standardised one is not
+    path = tmp_path / "norm.ckpt"
+    torch.save({"state_dict": model.state_dict()}, path)
+    again = VDGNS(encoding_norm=True)
+    again.load_state_dict(torch.load(path)["state_dict"])
+    assert torch.equal(again.encoding_norm.running_var, model.encoding_norm.running_var)
+    assert not any("encoding_norm" in k for k in VDGNS().state_dict())
+
+
+def test_a_model_pickled_before_the_newer_options_still_runs(dm):
+    """An MLflow model is a pickle of the module: one logged before ``material_balance``,
+    ``encoding_norm`` and the sparse first layer existed has none of their hyperparameters or
+    attributes, and must still encode, predict and evaluate (the defaults apply)."""
+    import pickle
+
+    from vdgns.models.simulator import VideoEncoderConfig
+
+    for ve in (VideoEncoderConfig(), VideoEncoderConfig(inputs="motion", pool=4)):
+        model = VDGNS(video_encoder=ve)
+        model.set_stats(dm.stats)
+        for key in ("material_balance", "encoding_norm"):
+            del model.hparams[key]
+        del model.video_encoder._sparse_first_layer
+        old = pickle.loads(pickle.dumps(model))
+        raw = next(iter(dm.val_dataloader()))
+        batch = dm.make_batch(raw, stats=old.stats)
+        with torch.no_grad():
+            loss, mse = old.model_step(batch)
+        assert torch.isfinite(loss) and mse.shape == (batch.num_states,)
+
+
+@pytest.mark.slow
+def test_training_lowers_the_loss(tiny_data, tmp_path):
+    """A few hundred steps on the tiny data set lower the training loss clearly."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8)
+    model = VDGNS(lr=1e-3, lr_decay=1.0)
+    losses = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            losses.append(float(outputs["loss"]))
+
+    trainer = bare_trainer(240, callbacks=[Record()])
+    trainer.fit(model, datamodule=dm)
+    first, last = np.mean(losses[:30]), np.mean(losses[-30:])
+    assert last < 0.7 * first, f"loss {first:.3f} -> {last:.3f}"  # measured 1.55 -> 0.84
