@@ -13,55 +13,15 @@ import numpy as np
 import pytest
 import yaml
 
+from tests.conftest import CONF as TESTS_CONF
 from vdgns import evaluate, fit
 from vdgns.data.dataset import DataError
 from vdgns.data.schema import MATERIALS
 from vdgns.evaluation import callbacks
 from vdgns.tracking import TrackingError
 
-# Sizes for seconds: the tiny preset's callbacks, smaller still. Figure1 comes first on purpose
-# (it must evaluate the others itself), and OneStepMSE also runs after every validation.
-FAST = [
-    {"class_path": "vdgns.evaluation.callbacks.Figure1"},
-    {
-        "class_path": "vdgns.evaluation.callbacks.OneStepMSE",
-        "init_args": {"state_stride": 60, "every_n_epochs": 1},
-    },
-    {
-        "class_path": "vdgns.evaluation.callbacks.Rollout",
-        "init_args": {
-            "steps": 10,
-            "max_trajectories": 4,
-            "frame_stride": 5,
-            "n_animations": 2,
-            "gif_stride": 2,
-        },
-    },
-    {
-        "class_path": "vdgns.evaluation.callbacks.NoiseRobustness",
-        "init_args": {"levels": [0.0, 0.5, 2.0], "state_stride": 100},
-    },
-    {"class_path": "vdgns.evaluation.callbacks.LatentSpace", "init_args": {"grid_size": 20}},
-    {"class_path": "vdgns.evaluation.callbacks.Silhouette", "init_args": {"lengths": [5, 20, 80]}},
-    # the same two on the training videos: logged beside the test ones, not in their place
-    {
-        "class_path": "vdgns.evaluation.callbacks.LatentSpace",
-        "init_args": {"grid_size": 20, "split": "train"},
-    },
-    {
-        "class_path": "vdgns.evaluation.callbacks.Silhouette",
-        "init_args": {"lengths": [80], "split": "train"},
-    },
-    {
-        "class_path": "vdgns.evaluation.callbacks.Linearity",
-        "init_args": {"n_interp": 3, "n_states": 1},
-    },
-    {"class_path": "vdgns.evaluation.callbacks.FrictionSweep", "init_args": {"state_stride": 100}},
-    {
-        "class_path": "vdgns.evaluation.callbacks.EncodingProbe",
-        "init_args": {"k": 3, "every_n_epochs": 1},
-    },
-]
+#: Every evaluation callback, sized for seconds, and a checkpoint.
+CALLBACKS = TESTS_CONF / "callbacks.yaml"
 FIGURES = ["noise", "rollout", "latent", "silhouette", "linearity", "friction", "figure1"]
 FIGURES += ["friction_pc1"]
 JSONS = ["one_step", "rollout", "noise", "latent", "silhouette", "linearity", "friction"]
@@ -71,14 +31,10 @@ VIDEO_ONLY = {"latent", "silhouette", "linearity", "encoding", "friction_pc1"}
 
 @pytest.fixture(scope="module")
 def store(tiny_data, tmp_path_factory):
-    """Both models trained a few steps by ``vdgns.fit`` into one sqlite store."""
+    """Both models trained a few steps by ``vdgns.fit`` with :data:`CALLBACKS` into one sqlite
+    store."""
     tmp = tmp_path_factory.mktemp("callbacks")
-    config = tmp / "fast.yaml"
-    checkpoint = {
-        "class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-        "init_args": {"monitor": "val/loss", "save_top_k": 1, "filename": "best"},
-    }
-    config.write_text(yaml.safe_dump({"trainer": {"callbacks": [checkpoint, *FAST]}}))
+    config = CALLBACKS
     uri = f"sqlite:///{tmp}/mlflow.db"
     runs = {}
     for model in ("vdgns", "baseline"):
