@@ -15,6 +15,7 @@ import yaml
 
 from tests.conftest import CONF as TESTS_CONF
 from vdgns import evaluate, fit
+from vdgns.config import CONF
 from vdgns.data.dataset import DataError
 from vdgns.data.schema import MATERIALS
 from vdgns.evaluation import callbacks
@@ -277,7 +278,7 @@ def test_preset_callbacks():
     assert tiny["OneStepMSE"].state_stride > 1 and tiny["Rollout"].max_trajectories == 4
     assert all(cb.every_n_epochs is None for cb in paper.values())
     # tiny.yaml repeats default.yaml's other callbacks (a list replaces the earlier one)
-    conf = Path(fit.CONF) / "fit"
+    conf = CONF / "fit"
     lists = [
         [c for c in yaml.safe_load((conf / f).read_text())["trainer"]["callbacks"]
          if not c["class_path"].startswith("vdgns.")]

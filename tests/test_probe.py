@@ -9,6 +9,7 @@ import mlflow
 import pytest
 
 from vdgns import probe
+from vdgns.config import CONF
 from vdgns.errors import UsageError
 
 
@@ -60,7 +61,7 @@ def test_motion_reference_separates_materials_from_their_trajectories(tiny_data)
 def test_probe_reads_the_paper_exact_config():
     """``--config conf/paper_exact.yaml``: Table 2's encoder on [0, 1] frames and the stored
     videos; options given on the command line still win; the defaults are the motion maps."""
-    exact = probe.CONF.parents[1] / "paper_exact.yaml"  # conf/paper_exact.yaml
+    exact = CONF / "paper_exact.yaml"
     ve = probe.encoder_config({}, exact)
     assert (ve.inputs, ve.pool, ve.pixel_offset, ve.frame_layers) == (
         "frames",

@@ -21,7 +21,8 @@ import os
 import sys
 
 from vdgns import tracking
-from vdgns.fit import PRESETS, UsageError
+from vdgns.config import PRESETS
+from vdgns.errors import UsageError
 
 #: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
 STEP_KEYS = ("epoch", "train/loss", "val/loss")

@@ -19,11 +19,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from vdgns.config import PRESETS, fit_files
 from vdgns.errors import UsageError
 from vdgns.tracking import MLflowConfig
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-PRESETS = ("paper", "tiny")
 
 
 def _pop_choice(argv: list[str], flag: str, choices, default: str) -> tuple[str, list[str]]:
@@ -47,14 +45,6 @@ def _pop_choice(argv: list[str], flag: str, choices, default: str) -> tuple[str,
         rest.append(a)
         i += 1
     return value, rest
-
-
-def config_files(model: str, preset: str) -> list[str]:
-    files = [CONF / "fit" / "default.yaml", CONF / "model" / f"{model}.yaml"]
-    preset_file = CONF / "fit" / f"{preset}.yaml"
-    if preset_file.exists():
-        files.append(preset_file)
-    return [str(f) for f in files]
 
 
 def build_cli(model: str, preset: str, args: list[str]):
@@ -113,7 +103,7 @@ def build_cli(model: str, preset: str, args: list[str]):
             seed_everything_default=0,
             auto_configure_optimizers=False,
             parser_kwargs={
-                "default_config_files": config_files(model, preset),
+                "default_config_files": [str(f) for f in fit_files(model, preset)],
                 "description": description,
                 "prog": "python -m vdgns.fit",
             },

@@ -38,7 +38,6 @@ import mlflow
 import numpy as np
 import torch
 import torch.nn.functional as F
-import yaml
 from sklearn.metrics import confusion_matrix
 
 from vdgns import tracking
@@ -51,9 +50,6 @@ from vdgns.evaluation import metrics
 from vdgns.evaluation.studies import read_videos
 from vdgns.models.simulator import VideoEncoderConfig
 from vdgns.models.video import VideoEncoder
-
-CONF = Path(__file__).resolve().parent.parent / "conf" / "model" / "vdgns.yaml"
-FIT_CONF = CONF.parent.parent / "fit" / "default.yaml"
 
 
 def load_videos(
@@ -105,35 +101,24 @@ def motion_reference(
     return float(clf.score(motion_features(root, "test", first_frame), test_y))
 
 
-def _section(path: Path | None, *keys: str) -> dict:
-    """``keys`` of a YAML config file (``{}`` where absent or no file)."""
-    if path is None:
-        return {}
-    if not Path(path).is_file():
-        raise UsageError(f"--config {path}: no such file")
-    node = yaml.safe_load(Path(path).read_text()) or {}
-    for key in keys:
-        node = (node or {}).get(key) or {}
-    return dict(node)
+def _layered(cls, keys: tuple[str, ...], overrides: dict, config: Path | None):
+    """``cls`` from the section ``keys`` of VDGNS's layered configuration (``conf/``, then
+    ``config``), then ``overrides`` (None values left out)."""
+    from vdgns.config import fit_files, layered, section
 
-
-def _layered(cls, default: Path, keys: tuple[str, ...], overrides: dict, config: Path | None):
-    """``cls`` from ``default``'s section ``keys``, then ``config``'s, then ``overrides`` (None
-    values left out)."""
-    base = _section(default, *keys)
-    base.update(_section(config, *keys))
+    base = section(layered(fit_files("vdgns", "paper", [config])), *keys)
     base.update({k: v for k, v in overrides.items() if v is not None})
     return cls(**base)
 
 
 def appearance_config(overrides: dict, config: Path | None = None) -> AppearanceConfig:
-    """``conf/fit/default.yaml``'s ``data.appearance``, then ``config``'s, then ``overrides``."""
-    return _layered(AppearanceConfig, FIT_CONF, ("data", "appearance"), overrides, config)
+    """The ``data.appearance`` of ``vdgns.fit --model vdgns`` (and ``config``), then ``overrides``."""
+    return _layered(AppearanceConfig, ("data", "appearance"), overrides, config)
 
 
 def encoder_config(overrides: dict, config: Path | None = None) -> VideoEncoderConfig:
-    """``conf/model/vdgns.yaml``'s video encoder, then ``config``'s, then ``overrides``."""
-    return _layered(VideoEncoderConfig, CONF, ("model", "video_encoder"), overrides, config)
+    """The ``model.video_encoder`` of ``vdgns.fit --model vdgns`` (and ``config``), then ``overrides``."""
+    return _layered(VideoEncoderConfig, ("model", "video_encoder"), overrides, config)
 
 
 def _int_list(text: str) -> list[int]:

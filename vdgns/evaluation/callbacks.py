@@ -111,7 +111,6 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import yaml
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_warn
 
@@ -957,20 +956,9 @@ def default_callbacks(
     jsonargparse), and instantiates the entries of this module: the YAML files are the one
     place the sizes are set.
     """
-    from vdgns.fit import CONF, PRESETS, UsageError
+    from vdgns.config import fit_files, layered, section
 
-    if preset not in PRESETS:
-        raise UsageError(f"--preset {preset!r} is not known: choose one of {', '.join(PRESETS)}")
-    files = [CONF / "fit" / "default.yaml", CONF / "fit" / f"{preset}.yaml"]
-    if config is not None:
-        if not Path(config).is_file():
-            raise UsageError(f"--config {config} does not exist")
-        files.append(Path(config))
-    entries: list[dict] = []
-    for path in files:
-        if path.exists():
-            cfg = yaml.safe_load(path.read_text()) or {}
-            entries = (cfg.get("trainer") or {}).get("callbacks") or entries
+    entries = section(layered(fit_files(None, preset, [config])), "trainer").get("callbacks") or []
     out = []
     for entry in entries:
         module, _, cls = entry["class_path"].rpartition(".")
