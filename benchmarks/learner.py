@@ -8,7 +8,7 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     normalisation, training noise) on batches of 8 states, and the neighbour search alone;
 (b) training: forward + backward + Adam step of VDGNS (video encoder on 80-frame videos) and of
     the baseline, on prebuilt batches ("compute step"), split into its parts and profiled by op
-    kind, beside the *floor*: the FLOPs of every layer (the models' ``flops()``, backward = 2x
+    kind, beside the *floor*: the FLOPs of every layer (:mod:`benchmarks.flops`, backward = 2x
     forward except the weight-only gradient of layers fed with data) at the matrix-multiply rate
     ``torch.mm`` reaches here on matrices shaped like the biggest layers, measured in the same
     run; then the whole Lightning training loop (HDF5 reads, graphs, step, logging);
@@ -42,6 +42,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from benchmarks.flops import (
+    first_linear_flops,
+    gns_computed_flops,
+    gns_flops,
+    video_encoder_flops,
+)
 from benchmarks.generation import RESULTS, CpuShare, load_average, machine_info, update_results
 from vdgns.models.sparse import CSR_LABEL
 
@@ -228,19 +234,14 @@ def bench_graphs(dm, raws: list[dict], rounds: int) -> dict:
 # --------------------------------------------------------------------------- (b) training
 
 
-def first_linear_flops(mlp, rows: int) -> int:
-    """FLOPs of the first Linear of ``mlp`` on ``rows`` rows (its input needs no gradient)."""
-    lin = mlp.linears[0]
-    return 2 * lin.in_features * lin.out_features * rows
-
-
 def model_flops(model, n_nodes: float, n_edges: float, batch: int, frames: int) -> dict:
     """Forward and forward+backward FLOPs of one training step of ``model``.
 
     Two counts of the GNS: ``gns_*`` counts every Linear of the architecture as Table 2 draws it
-    (``GNS.flops``: the edge MLP's first layer on its 144 inputs), the floor the issue defines;
-    ``gns_*_computed`` counts what ``GNS.forward`` multiplies (``GNS.computed_flops``: split
-    first layer, factored edge latents), a stricter floor. Backward = 2x forward (input and
+    (:func:`~benchmarks.flops.gns_flops`: the edge MLP's first layer on its 144 inputs), the
+    floor the issue defines; ``gns_*_computed`` counts what ``GNS.forward`` multiplies
+    (:func:`~benchmarks.flops.gns_computed_flops`: split first layer, factored edge latents), a
+    stricter floor. Backward = 2x forward (input and
     weight gradients), except the first layer of every MLP fed with data (node/edge encoders,
     the video's frame MLP), whose input gradient is never needed.
     """
@@ -248,12 +249,13 @@ def model_flops(model, n_nodes: float, n_edges: float, batch: int, frames: int) 
     gns_skip = first_linear_flops(model.gns.node_encoder, n)
     gns_skip += first_linear_flops(model.gns.edge_encoder, e)
     out = {}
-    for key, fwd in (("", model.gns.flops(n, e)), ("_computed", model.gns.computed_flops(n, e))):
+    counts = (("", gns_flops(model.gns, n, e)), ("_computed", gns_computed_flops(model.gns, n, e)))
+    for key, fwd in counts:
         out[f"gns_forward{key}"] = fwd
         out[f"gns_train{key}"] = 3 * fwd - gns_skip
     enc = getattr(model, "video_encoder", None)
     if enc is not None:
-        vid_fwd = batch * enc.flops(frames)
+        vid_fwd = batch * video_encoder_flops(enc, frames)
         skip = first_linear_flops(enc.frame_encoder, batch * frames)
         out.update(video_forward=vid_fwd, video_train=3 * vid_fwd - skip)
     return out

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from vdgns.models import GNS, MLP, InteractionNetwork, VideoEncoder, semi_implicit_euler
+from vdgns.models import GNS, MLP, InteractionNetwork, VideoEncoder, factored, semi_implicit_euler
 from vdgns.models.sparse import SPARSE_MIN_EDGES, edge_first_layer, edge_plan, scatter_sum
 
 
@@ -140,6 +140,11 @@ def test_message_passing_matches_index_add(residual: bool) -> None:
     ref_node, ref_edge = _reference_block(block, x, edge_index, edge_attr)
     torch.testing.assert_close(node, ref_node)
     torch.testing.assert_close(edge, ref_edge)
+    for sparse in (True, False):  # the fast path's block, on both message-passing paths
+        plan = edge_plan(edge_index, 4, torch.float32, sparse=sparse)
+        fast_node, fast_edge = factored.block(block, x, edge_attr, plan)
+        torch.testing.assert_close(fast_node, ref_node)
+        torch.testing.assert_close(fast_edge, ref_edge)
     # Sum at the receiver, sender first: edge 0's latent is phi_e([e_0, x_0, x_1]).
     torch.testing.assert_close(
         edge[0] - (edge_attr[0] if residual else 0),
@@ -160,6 +165,14 @@ def _reference_gns(model: GNS, x, edge_index, edge_attr):
     return model.decoder(node)
 
 
+def _output_and_gradients(model: GNS, x, edge_index, edge_attr):
+    """The output and every parameter's gradient of a fixed linear probe of it."""
+    model.zero_grad()
+    out = model(x, edge_index, edge_attr)
+    (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+    return out.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}
+
+
 def test_residual_variants_differ_and_match_reference() -> None:
     x, edge_index, edge_attr = _graph()
     torch.manual_seed(0)
@@ -171,16 +184,20 @@ def test_residual_variants_differ_and_match_reference() -> None:
         out = model(x, edge_index, edge_attr)
         assert out.shape == (7, 2) and torch.isfinite(out).all()
         torch.testing.assert_close(out, _reference_gns(model, x, edge_index, edge_attr))
+        model.fast = False  # the reference layers
+        torch.testing.assert_close(model(x, edge_index, edge_attr), out)
         outputs[residual] = out
     assert not torch.allclose(outputs["processor"], outputs["block"])
     assert not torch.allclose(outputs["processor"], outputs["none"])
     assert not torch.allclose(outputs["block"], outputs["none"])
 
 
+@pytest.mark.parametrize("fast", [True, False])
 @pytest.mark.parametrize("residual", ["processor", "block", "none"])
 @pytest.mark.parametrize("layer_norm", [False, True])
-def test_gradient_reaches_every_parameter(residual: str, layer_norm: bool) -> None:
+def test_gradient_reaches_every_parameter(residual: str, layer_norm: bool, fast: bool) -> None:
     model = GNS(residual=residual, layer_norm=layer_norm)
+    model.fast = fast
     x, edge_index, edge_attr = _graph()
     model(x, edge_index, edge_attr).square().sum().backward()
     for name, p in model.named_parameters():
@@ -223,67 +240,48 @@ def test_reset_parameters_redraws() -> None:
             assert torch.all(module.weight == 1) and torch.all(module.bias == 0)
 
 
-def test_gns_flops_hand_count() -> None:
-    model = GNS(
-        node_in=3, edge_in=2, out_features=2, latent_size=4, hidden_size=5, message_passing_steps=2
-    )
-    n, e = 6, 10
-    node_enc = 2 * n * (3 * 5 + 5 * 4)
-    edge_enc = 2 * e * (2 * 5 + 5 * 4)
-    node_mlp = 2 * n * (8 * 5 + 5 * 4)
-    decoder = 2 * n * (4 * 5 + 5 * 2)
-    # The architecture: edge MLP(12; 5; 4) on every edge.
-    block = 2 * e * (12 * 5 + 5 * 4) + node_mlp
-    assert model.flops(n, e) == node_enc + edge_enc + 2 * block + decoder
-    # As computed (factored): first layer split into edge (e rows) + sender and receiver (n rows
-    # each) parts and the (5 x 4) @ (4 x 5) weight product; the last layer on the n sums; the
-    # edge encoder without its last layer.
-    assert model.factored
-    block = 2 * (e + 2 * n) * (4 * 5) + 2 * 5 * 4 * 4 + 2 * n * (5 * 4) + node_mlp
-    edge_enc = 2 * e * (2 * 5)
-    assert model.computed_flops(n, e) == node_enc + edge_enc + 2 * block + decoder
-    # Plain (per-block residual): split first layer, last layer on the edges.
-    model = GNS(
-        node_in=3,
-        edge_in=2,
-        latent_size=4,
-        hidden_size=5,
-        message_passing_steps=2,
-        residual="block",
-    )
-    assert not model.factored
-    block = 2 * (e + 2 * n) * (4 * 5) + 2 * e * (5 * 4) + node_mlp
-    edge_enc = 2 * e * (2 * 5 + 5 * 4)
-    assert model.computed_flops(n, e) == node_enc + edge_enc + 2 * block + decoder
-    # Table 2 model, one graph of 150 particles and 45 neighbours each.
-    assert 0 < GNS().computed_flops(150, 150 * 45) < 0.6 * GNS().flops(150, 150 * 45)
-
-
 @pytest.mark.parametrize(
     "kwargs",
     [{}, {"hidden_layers": 2}, {"hidden_size": [6, 5]}, {"residual": "none"}, {"latent_size": 5}],
 )
 def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
-    """The factored processor is the same function as the plain one, gradients included."""
+    """The factored processor is the same function as the reference layers (``fast = False``,
+    themselves equal to plain torch: test_residual_variants_differ_and_match_reference),
+    gradients included."""
     x, edge_index, edge_attr = _graph(n=9, seed=4)
     torch.manual_seed(1)
     model = GNS(**kwargs)
-    assert model.factored
-    out = model(x, edge_index, edge_attr)
-    (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
-    grads = {k: p.grad.clone() for k, p in model.named_parameters()}
-    model.zero_grad()
-    ref = _reference_gns(model, x, edge_index, edge_attr)
-    (ref * torch.linspace(-1, 1, ref.numel()).reshape(ref.shape)).sum().backward()
-    torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-5)
-    for k, p in model.named_parameters():
-        torch.testing.assert_close(grads[k], p.grad, atol=1e-6, rtol=1e-5, msg=k)
+    assert factored.factorable(model)
+    out, grads = _output_and_gradients(model, x, edge_index, edge_attr)
+    model.fast = False
+    plain, plain_grads = _output_and_gradients(model, x, edge_index, edge_attr)
+    torch.testing.assert_close(out, plain, atol=1e-6, rtol=1e-5)
+    for k in grads:
+        torch.testing.assert_close(grads[k], plain_grads[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"layer_norm": True}, {"residual": "block"}, {"hidden_layers": 0}]
+)
+def test_fast_path_equals_reference_layers_when_not_factorable(kwargs: dict) -> None:
+    """Without the factoring the fast path still splits the first layer: the same function as the
+    reference layers, gradients included."""
+    x, edge_index, edge_attr = _graph(n=9, seed=6)
+    torch.manual_seed(3)
+    model = GNS(**kwargs)
+    out, grads = _output_and_gradients(model, x, edge_index, edge_attr)
+    model.fast = False
+    plain, plain_grads = _output_and_gradients(model, x, edge_index, edge_attr)
+    torch.testing.assert_close(out, plain, atol=1e-6, rtol=1e-5)
+    for k in grads:
+        torch.testing.assert_close(grads[k], plain_grads[k], atol=1e-6, rtol=1e-5, msg=k)
 
 
 def test_plain_path_when_not_factorable() -> None:
-    assert not GNS(layer_norm=True).factored
-    assert not GNS(residual="block").factored
-    assert not GNS(hidden_layers=0).factored
+    assert factored.factorable(GNS())
+    assert not factored.factorable(GNS(layer_norm=True))
+    assert not factored.factorable(GNS(residual="block"))
+    assert not factored.factorable(GNS(hidden_layers=0))
 
 
 # --- Video encoder -------------------------------------------------------------------------
@@ -361,18 +359,6 @@ def test_video_encoder_gradients_and_reset(small_encoder: VideoEncoder) -> None:
     assert not torch.equal(before, enc.head.weight)
     direct = VideoEncoder(image_size=8, frame_layers=(16, 12), lstm_input=None, lstm_hidden=5)
     assert direct.lstm.input_size == 12 and direct(torch.rand(1, 3, 8, 8, 3)).shape == (1, 4)
-
-
-def test_video_encoder_flops_hand_count() -> None:
-    enc = VideoEncoder(
-        image_size=2, channels=1, frame_layers=(3, 2), lstm_input=5, lstm_hidden=4, encoding_dim=2
-    )
-    f = 7
-    frame = 2 * f * (4 * 3 + 3 * 2)
-    projection = 2 * f * 2 * 5
-    lstm = 2 * f * 4 * 4 * (5 + 4)
-    head = 2 * 4 * 2
-    assert enc.flops(f) == frame + projection + lstm + head
 
 
 # --- Integrator ----------------------------------------------------------------------------
@@ -464,10 +450,7 @@ def test_gns_sparse_equals_plain_with_gradients(kwargs: dict) -> None:
     runs = []
     for sparse in (True, False):
         model.sparse = sparse
-        model.zero_grad()
-        out = model(x, edge_index, edge_attr)
-        (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
-        runs.append((out.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}))
+        runs.append(_output_and_gradients(model, x, edge_index, edge_attr))
     (out_s, grads_s), (out_p, grads_p) = runs
     torch.testing.assert_close(out_s, out_p, atol=1e-6, rtol=1e-5)
     for k in grads_s:
@@ -558,7 +541,6 @@ def test_video_encoder_input_options(kwargs: dict) -> None:
     assert p.shape == (2, 4) and torch.allclose(p, enc(video.float() / 255), atol=1e-5)
     p.sum().backward()
     assert all(q.grad is not None and q.grad.abs().sum() > 0 for q in enc.parameters())
-    assert enc.flops(5) > 0
 
 
 def test_video_encoder_frames_fast_path_equals_the_plain_layers() -> None:

@@ -105,14 +105,6 @@ class MLP(nn.Module):
         """``(..., in_features) -> (..., out_features)``."""
         return self.layers(x)
 
-    def flops(self, rows: int) -> int:
-        """Matmul FLOPs of ``rows`` inputs: ``2 * in * out * rows`` per Linear.
-
-        Bias additions, activations and LayerNorm are not counted (they are ``O(out)`` per row
-        against ``O(in * out)``): the count is the floor set by the matrix multiplications.
-        """
-        return sum(2 * lin.in_features * lin.out_features * rows for lin in self.linears)
-
     def __repr__(self) -> str:
         sizes = "; ".join(str(s) for s in [self.in_features, *self.hidden, self.out_features])
         extras = [self.activation_name]

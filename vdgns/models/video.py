@@ -107,10 +107,8 @@ class VideoEncoder(nn.Module):
         c = {"both": 2 * channels, "motion": 1}.get(inputs, channels)
         h, w = height // pool, width // pool
         convs: list[nn.Module] = []
-        self._conv_flops = 0  # per frame
         for out in conv_channels:
             convs += [nn.Conv2d(c, int(out), 3, stride=2, padding=1), nn.ReLU()]
-            self._conv_flops += 2 * c * int(out) * 9 * ((h + 1) // 2) * ((w + 1) // 2)
             c, h, w = int(out), (h + 1) // 2, (w + 1) // 2
         self.conv = nn.Sequential(*convs)
         self.frame_encoder = MLP(
@@ -247,21 +245,6 @@ class VideoEncoder(nn.Module):
                 f"VideoEncoder: lengths must lie in [1, F={frames}], got {lengths.tolist()}"
             )
         return lengths.long()
-
-    def flops(self, n_frames: int) -> int:
-        """Forward-pass FLOPs of one video of ``n_frames`` frames (multiply by ``B``).
-
-        ``2 * in * out`` per row of every Linear (frame MLP and projection on ``n_frames``
-        rows, the head on one row) and, per frame, the LSTM's gate matmuls
-        ``2 * 4 * hidden * (input + hidden)``. Biases, activations and the LSTM's elementwise
-        gate arithmetic are not counted.
-        """
-        total = self.frame_encoder.flops(n_frames) + self._conv_flops * n_frames
-        if isinstance(self.projection, nn.Linear):
-            total += 2 * self.projection.in_features * self.projection.out_features * n_frames
-        hidden, inputs = self.lstm.hidden_size, self.lstm.input_size
-        total += 2 * 4 * hidden * (inputs + hidden) * n_frames
-        return total + 2 * self.head.in_features * self.head.out_features
 
     def __repr__(self) -> str:
         h, w, c = self.frame_shape
