@@ -258,7 +258,7 @@ def test_evaluate_errors(store, tmp_path, capsys, monkeypatch):
             ["--run-id", store["runs"]["vdgns"], "--tracking-uri", uri,
              "--checkpoint", str(baseline_ckpt)]
         )  # fmt: skip
-    with pytest.raises(DataError, match="does not exist: pass --data-root"):
+    with pytest.raises(DataError, match="does not exist: pass --data.root"):
         evaluate.main(
             ["--run-id", store["runs"]["vdgns"], "--tracking-uri", uri,
              "--data-root", str(tmp_path / "nowhere")]

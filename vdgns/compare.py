@@ -14,7 +14,7 @@ well P tells the material of unseen videos) also ``comparison/encoding.md`` and
 ``compare/encoding_<name>``, ``compare/friction_pc1_spearman`` (n/a for the baseline). Examples::
 
     python -m vdgns.compare
-    python -m vdgns.compare --vdgns 1f2e... --baseline 9c8b... --tracking-uri sqlite:///mlflow.db
+    python -m vdgns.compare --vdgns 1f2e... --baseline 9c8b... --mlflow.tracking_uri sqlite:///mlflow.db
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def find_run(uri: str, experiment: str, model: str, run_id: str | None = None):
         raise TrackingError(
             f"no FINISHED {model} run in experiment {experiment!r} of {uri}: train one with "
             f"`python -m vdgns.fit --model {model}`, or pass --{model} RUN_ID "
-            f"(and --experiment / --tracking-uri if it lives elsewhere)"
+            f"(and --experiment / --mlflow.tracking_uri if it lives elsewhere)"
         )
     return run
 
@@ -412,7 +412,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
     p.add_argument("--experiment", default="vdgns", help="MLflow experiment (default: vdgns)")
     p.add_argument(
+        "--mlflow.tracking_uri",
         "--tracking-uri",
+        dest="tracking_uri",
         default=None,
         help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
     )

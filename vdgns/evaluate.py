@@ -1,5 +1,5 @@
-"""``python -m vdgns.evaluate --run-id ID [--tracking-uri URI] [--checkpoint PATH]
-[--data-root DIR] [--preset paper|tiny] [--config FILE]``
+"""``python -m vdgns.evaluate --run-id ID [--mlflow.tracking_uri URI] [--checkpoint PATH]
+[--data.root DIR] [--preset paper|tiny] [--config FILE]``
 
 Re-runs the paper's evaluation (:mod:`vdgns.evaluation.callbacks`) on a trained run and logs it into that
 same MLflow run: the model is the run's logged model (``runs:/ID/model``; else its best
@@ -9,7 +9,7 @@ preset (the run's ``preset`` tag by default) in ``conf/fit/``, or of the ``train
 list of ``--config``. Examples::
 
     python -m vdgns.evaluate --run-id 0123abcd...
-    python -m vdgns.evaluate --run-id 0123abcd... --preset tiny --data-root data/tiny
+    python -m vdgns.evaluate --run-id 0123abcd... --preset tiny --data.root data/tiny
     python -m vdgns.evaluate --run-id 0123abcd... --checkpoint checkpoints/1/0123abcd.../best.ckpt
 """
 
@@ -41,18 +41,28 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument("--run-id", required=True, help="the MLflow run to evaluate and log into")
     p.add_argument(
+        "--mlflow.tracking_uri",
         "--tracking-uri",
+        dest="tracking_uri",
         default=None,
         help=f"MLflow store (default $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
     )
     p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
-    p.add_argument("--data-root", default=None, help="data folder (default: the run's data.root)")
     p.add_argument(
+        "--data.root",
+        "--data-root",
+        dest="data_root",
+        default=None,
+        help="data folder (default: the run's data.root)",
+    )
+    p.add_argument(
+        "--data.verify",
         "--data-verify",
+        dest="data_verify",
         action=argparse.BooleanOptionalAction,
         default=None,
         help="check the data files' sha256 against metadata.json (default: the data module's, "
-        "on; cached per file version); --no-data-verify trusts them unread",
+        "on; cached per file version); --no-data.verify trusts them unread",
     )
     p.add_argument(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
@@ -93,12 +103,12 @@ def datamodule_from_run(config: dict, root: str | None, verify: bool | None = No
     if root is not None:
         kwargs["root"] = root
     if not kwargs.get("root"):
-        raise UsageError("the run's config.yaml has no data.root: pass --data-root DIR")
+        raise UsageError("the run's config.yaml has no data.root: pass --data.root DIR")
     path = resolve_root(kwargs["root"])
     if not path.is_dir():
-        where = "--data-root" if root is not None else "the run's data.root"
+        where = "--data.root" if root is not None else "the run's data.root"
         raise DataError(
-            f"data folder {path} ({where}) does not exist: pass --data-root DIR, or make it "
+            f"data folder {path} ({where}) does not exist: pass --data.root DIR, or make it "
             f"with `make data PRESET=<preset>`"
         )
     kwargs["root"] = str(path)

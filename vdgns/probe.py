@@ -162,7 +162,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--experiment", default="vdgns-probe", help="MLflow experiment")
     p.add_argument(
-        "--tracking-uri", default=None, help="MLflow store (default: sqlite:///mlflow.db)"
+        "--mlflow.tracking_uri",
+        "--tracking-uri",
+        dest="tracking_uri",
+        default=None,
+        help="MLflow store (default: sqlite:///mlflow.db)",
     )
     p.add_argument("--run-name", default=None)
     for f in fields(VideoEncoderConfig):

@@ -249,9 +249,15 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
     p.add_argument("--materials", nargs="+", default=["sand", "snow"])
     p.add_argument("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
     p.add_argument("--steps", type=int, default=300, help="predicted frames (default 300)")
-    p.add_argument("--data-root", default=None, help="data folder (default: the run's)")
+    p.add_argument(
+        "--data.root",
+        "--data-root",
+        dest="data_root",
+        default=None,
+        help="data folder (default: the run's)",
+    )
     p.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
-    p.add_argument("--tracking-uri", default=None)
+    p.add_argument("--mlflow.tracking_uri", "--tracking-uri", dest="tracking_uri", default=None)
     args = p.parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)

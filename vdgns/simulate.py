@@ -23,7 +23,7 @@ predicted frames, ``time`` (T,) in s after the start, ``initial_window`` (C + 1,
 prediction and, for a test state, the truth, side by side.
 
 For VDGNS it also prints which material P is nearest to, by the P of the run's training videos
-(encoded again from its data set; ``--data-root`` if it moved): the nearest material mean and a
+(encoded again from its data set; ``--data.root`` if it moved): the nearest material mean and a
 linear probe's probabilities, with the probe's accuracy on the run's unseen test videos
 (``eval/encoding/linear_acc_test``, logged by :class:`vdgns.evaluation.callbacks.EncodingProbe`).
 """
@@ -257,7 +257,7 @@ class TrainedRun:
         root = override or (self.config.get("data") or {}).get("root")
         if not root:
             raise SimulationError(
-                f"run {self.run_id} records no data.root: pass --data-root DIR (the folder of "
+                f"run {self.run_id} records no data.root: pass --data.root DIR (the folder of "
                 f"its data set) for --test-video / --test-state"
             )
         return resolve_root(root)
@@ -309,7 +309,7 @@ def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None =
     if not path.exists():
         raise SimulationError(
             f"{path} does not exist: --test-video / --test-state read the test split of the "
-            f"run's data set; pass --data-root DIR or {schema.REGENERATE}"
+            f"run's data set; pass --data.root DIR or {schema.REGENERATE}"
         )
     run_hash, data_meta = trained.tags.get("dataset_hash"), schema.load_metadata(root)
     data_hash = schema.verify_files(root, data_meta, skip=verify is False).dataset_hash
@@ -445,7 +445,7 @@ def nearest_material(
         return None, str(e)
     path = schema.split_path(root, "train")
     if not path.exists():
-        return None, f"{path} does not exist: pass --data-root DIR (the run's data set)"
+        return None, f"{path} does not exist: pass --data.root DIR (the run's data set)"
     ds, model = _split(trained, path), trained.model
     encodings = []
     with torch.no_grad():
@@ -602,18 +602,28 @@ def _parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
     )
     p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
-    p.add_argument("--data-root", default=None, help="data set of --test-* (default: the run's)")
     p.add_argument(
+        "--data.root",
+        "--data-root",
+        dest="data_root",
+        default=None,
+        help="data set of --test-* (default: the run's)",
+    )
+    p.add_argument(
+        "--data.verify",
         "--data-verify",
+        dest="data_verify",
         action=argparse.BooleanOptionalAction,
         default=None,
         help="check the data files' sha256 against metadata.json (default on, cached per file "
-        "version); --no-data-verify trusts them unread",
+        "version); --no-data.verify trusts them unread",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument(
+        "--mlflow.tracking_uri",
         "--tracking-uri",
+        dest="tracking_uri",
         default=None,
         help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
     )

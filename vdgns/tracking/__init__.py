@@ -109,7 +109,7 @@ def get_run(uri: str, run_id: str):
         raise TrackingError(
             f"there is no MLflow run {run_id!r} in {uri}: list runs with `mlflow ui "
             f"--backend-store-uri {uri}` (or check the tracking URI: MLFLOW_TRACKING_URI, "
-            f"--mlflow.tracking_uri for fit, --tracking-uri for evaluate/compare/simulate)"
+            f"--mlflow.tracking_uri for fit, --mlflow.tracking_uri for evaluate/compare/simulate)"
         ) from None
 
 
