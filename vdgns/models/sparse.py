@@ -7,7 +7,8 @@ On a CPU torch's ``index_add_``/``scatter_add_`` run single-threaded through an 
 and cost ~3x a CSR product (``torch.sparse`` on MKL) over the same numbers; the gathers of the
 first layer also cost two passes and an add. :class:`EdgePlan` holds the edge list of one graph
 as two (N x E) CSR incidence matrices (edges by receiver, edges by sender), built once per
-forward pass and shared by every block, and the two autograd functions below use them:
+forward pass (by :func:`vdgns.models.factored.process`) and shared by every block, and the two
+autograd functions below use them:
 
 * :func:`edge_first_layer` ``= edge_in @ W.T + P[senders] + Q[receivers]`` in one output
   buffer (``embedding_bag`` sums both gathers, ``addmm`` adds the product in place); backward,
