@@ -173,6 +173,21 @@ def _output_and_gradients(model: GNS, x, edge_index, edge_attr):
     return out.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}
 
 
+def _assert_same_function(run, other) -> None:
+    """Two ``_output_and_gradients`` results equal up to float32 rounding."""
+    (out, grads), (other_out, other_grads) = run, other
+    torch.testing.assert_close(out, other_out, atol=1e-6, rtol=1e-5)
+    for k in grads:
+        torch.testing.assert_close(grads[k], other_grads[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def _assert_fast_path_is_the_reference(model: GNS, graph) -> None:
+    """``model`` with ``fast`` (the default) and without: the same outputs and gradients."""
+    fast = _output_and_gradients(model, *graph)
+    model.fast = False
+    _assert_same_function(fast, _output_and_gradients(model, *graph))
+
+
 def test_residual_variants_differ_and_match_reference() -> None:
     x, edge_index, edge_attr = _graph()
     torch.manual_seed(0)
@@ -248,16 +263,10 @@ def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
     """The factored processor is the same function as the reference layers (``fast = False``,
     themselves equal to plain torch: test_residual_variants_differ_and_match_reference),
     gradients included."""
-    x, edge_index, edge_attr = _graph(n=9, seed=4)
     torch.manual_seed(1)
     model = GNS(**kwargs)
     assert factored.factorable(model)
-    out, grads = _output_and_gradients(model, x, edge_index, edge_attr)
-    model.fast = False
-    plain, plain_grads = _output_and_gradients(model, x, edge_index, edge_attr)
-    torch.testing.assert_close(out, plain, atol=1e-6, rtol=1e-5)
-    for k in grads:
-        torch.testing.assert_close(grads[k], plain_grads[k], atol=1e-6, rtol=1e-5, msg=k)
+    _assert_fast_path_is_the_reference(model, _graph(n=9, seed=4))
 
 
 @pytest.mark.parametrize(
@@ -266,15 +275,10 @@ def test_factored_forward_equals_plain_with_gradients(kwargs: dict) -> None:
 def test_fast_path_equals_reference_layers_when_not_factorable(kwargs: dict) -> None:
     """Without the factoring the fast path still splits the first layer: the same function as the
     reference layers, gradients included."""
-    x, edge_index, edge_attr = _graph(n=9, seed=6)
     torch.manual_seed(3)
     model = GNS(**kwargs)
-    out, grads = _output_and_gradients(model, x, edge_index, edge_attr)
-    model.fast = False
-    plain, plain_grads = _output_and_gradients(model, x, edge_index, edge_attr)
-    torch.testing.assert_close(out, plain, atol=1e-6, rtol=1e-5)
-    for k in grads:
-        torch.testing.assert_close(grads[k], plain_grads[k], atol=1e-6, rtol=1e-5, msg=k)
+    assert not factored.factorable(model)
+    _assert_fast_path_is_the_reference(model, _graph(n=9, seed=6))
 
 
 def test_plain_path_when_not_factorable() -> None:
@@ -451,10 +455,7 @@ def test_gns_sparse_equals_plain_with_gradients(kwargs: dict) -> None:
     for sparse in (True, False):
         model.sparse = sparse
         runs.append(_output_and_gradients(model, x, edge_index, edge_attr))
-    (out_s, grads_s), (out_p, grads_p) = runs
-    torch.testing.assert_close(out_s, out_p, atol=1e-6, rtol=1e-5)
-    for k in grads_s:
-        torch.testing.assert_close(grads_s[k], grads_p[k], atol=1e-6, rtol=1e-5, msg=k)
+    _assert_same_function(*runs)
 
 
 def test_gns_under_bfloat16_autocast_on_a_large_graph() -> None:
