@@ -5,6 +5,10 @@ Sanchez-Gonzalez et al. 2020 ("Learning to Simulate Complex Physics with Graph N
 the sizes of the VDGNS paper, Appendix B, Table 2. The network maps the
 (normalised) node and edge features of one state to per-particle (normalised) accelerations;
 :func:`semi_implicit_euler` turns the de-normalised acceleration into the next state.
+
+The layers here are the reference, written as the equations read; :meth:`GNS.forward` runs its
+edge encoder and processor through :mod:`vdgns.models.factored`, the same function with fewer
+products (``GNS.fast``).
 """
 
 from __future__ import annotations
