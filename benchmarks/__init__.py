@@ -4,5 +4,6 @@
   rollouts, the evaluation (``make bench``);
 * ``python -m benchmarks.generation``: the data generator (``make bench-data``);
 * ``python -m benchmarks.gpu``: the GPU check (``make bench-gpu``);
-* ``python -m benchmarks.checksums``: what the data integrity checks cost.
+* ``python -m benchmarks.checksums``: what the data integrity checks cost;
+* :mod:`benchmarks.flops`: the matmul FLOPs of the models, the floor the timings are set against.
 """

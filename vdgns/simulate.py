@@ -44,8 +44,6 @@ from vdgns import tracking
 from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
 
-#: The test state starts at t = 1 s, like the evaluation's rollouts.
-START_TIME = 1.0
 DEFAULT_OUT = Path("outputs/simulation.h5")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 #: Aspect ratios up to this are stretched to a square; wider frames must be cropped first.
@@ -262,6 +260,11 @@ class TrainedRun:
             )
         return resolve_root(root)
 
+    @property
+    def first_frame(self) -> int:
+        """The frame the run's evaluation starts from (its ``data.first_frame``: t = 1 s)."""
+        return int((self.config.get("data") or {}).get("first_frame", 100))
+
     def video_frames(self) -> int | None:
         v = (self.config.get("data") or {}).get("video_frames")
         return None if v is None else int(v)
@@ -345,12 +348,13 @@ def read_test_state(
     """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
     ds = _test_file(trained, data_root, verify)
     name = _check_index(k, ds, "--test-state")
-    t0, c = round(START_TIME / trained.dt), trained.history
+    t0, c = trained.first_frame, trained.history
     if t0 + 1 >= ds.info.n_frames:
         raise SimulationError(f"{ds.path}: {name} has only {ds.info.n_frames} frames")
     window = ds.read_positions(k, slice(t0 - c, t0 + 1)).transpose(1, 0, 2)
     truth = ds.read_positions(k, slice(t0 + 1, t0 + 1 + n_steps))
-    return window, truth, f"{ds.path}:{name} at t = {START_TIME:g} s", ds.info.materials[k]
+    where = f"{ds.path}:{name} at t = {t0 * trained.dt:g} s"
+    return window, truth, where, ds.info.materials[k]
 
 
 def disc_state(

@@ -34,7 +34,7 @@ trainer:
         state_stride: 1           # every test state ("averaged across the whole evaluation dataset")
     - class_path: vdgns.evaluation.callbacks.Rollout           # Figure 1 top-middle, GIFs
       init_args:
-        start: 100                # t = 1 s
+        start: null               # null = data.first_frame (t = 1 s)
         steps: 300                # to t = 4 s (cut to the 299 steps a 400-frame trajectory holds)
         max_trajectories: null    # every test trajectory
         frame_stride: 1           # W1 at every frame

@@ -28,7 +28,7 @@ trainer:
         state_stride: 20
     - class_path: vdgns.evaluation.callbacks.Rollout
       init_args:
-        start: 100
+        start: null
         steps: 100                # to t = 2 s (a barely trained model piles particles up: slow)
         max_trajectories: 4       # one per material
         frame_stride: 10

@@ -395,7 +395,8 @@ class Rollout(EvaluationCallback):
     """Rollout error: W1 distance over time from t = 1 s to 4 s, and GIFs of a few rollouts.
 
     Args:
-        start: first frame (100: t = 1 s); the window is x_{start-C} .. x_start.
+        start: first frame (None: the data module's first_frame, t = 1 s); the window is
+            x_{start-C} .. x_start.
         steps: frames to roll out (300: to 4 s; cut to the frames the data holds).
         max_trajectories: test trajectories rolled out, balanced over materials (None: all).
         frame_stride: W1 every n-th frame (and the last one).
@@ -422,7 +423,7 @@ class Rollout(EvaluationCallback):
 
     def __init__(
         self,
-        start: int = 100,
+        start: int | None = None,
         steps: int = 300,
         max_trajectories: int | None = None,
         frame_stride: int = 1,

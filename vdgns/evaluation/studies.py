@@ -431,7 +431,7 @@ def _balanced(material_index: np.ndarray, n: int | None) -> np.ndarray:
 def rollouts(
     model,
     dm: VideoStateDataModule,
-    start: int = 100,
+    start: int | None = None,
     steps: int = 300,
     max_trajectories: int | None = None,
     seed: int = 0,
@@ -442,7 +442,8 @@ def rollouts(
     escape: float | None = None,
     walls: bool = WALLS,
 ) -> RolloutResult:
-    """Roll every test trajectory out from frame ``start`` (1 s) for ``steps`` frames (to 4 s).
+    """Roll every test trajectory out from frame ``start`` for ``steps`` frames (to 4 s);
+    ``start=None`` is the data module's ``first_frame`` (1 s, the paper's).
 
     The input window is x_{start-C} .. x_start of the truth; P comes from the video of another
     trajectory of the same material (seeded) or the one-hot class. All trajectories are rolled
@@ -463,7 +464,8 @@ def rollouts(
     """
     ds = dm.dataset(split)
     c = ds.history
-    steps = min(int(steps), ds.info.n_frames - 1 - int(start))
+    start = dm.hparams.first_frame if start is None else int(start)
+    steps = min(int(steps), ds.info.n_frames - 1 - start)
     if start < c or steps < 1:
         raise DataError(
             f"rollout from frame {start} needs {c} earlier frames and at least one later one; "
