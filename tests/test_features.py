@@ -112,3 +112,35 @@ def test_normalisation(dm):
     ref = edge_attributes_np(pos, stats.radius)
     ours = (g.edge_attr[: len(ref)] * stats.edge_std + stats.edge_mean).double().numpy()
     np.testing.assert_allclose(np.sort(ours[:, 0]), np.sort(ref[:, 0]), atol=1e-5)
+
+
+def test_statistics_features_equal_the_models_on_many_states(dm):
+    """The normalisation statistics (``vdgns.data.statistics``, numpy, in the generator) are
+    computed from the same features the model is fed (``build_graph``, torch): velocities, wall
+    distances and every edge attribute agree on states of every training trajectory."""
+    from vdgns.data.statistics import wall_distances_np
+
+    stats, ds = dm.stats, dm.dataset("train")
+    c = ds.history
+    bounds = stats.bounds.double().numpy()
+    for k in range(ds.n_traj):
+        for t in ds.frames[:: max(1, len(ds.frames) // 3)]:
+            window = ds.read_window(k, int(t))[:-1].astype(np.float64)  # x_{t-C} .. x_t
+            raw = collate([ds.sample(ds.read_window(k, int(t)), k, int(t), k)])
+            g = build_graph(raw["window"].double(), raw["batch"], stats.to(torch.float64))
+            vel = (
+                g.x[:, : 2 * c].reshape(-1, c, 2) * stats.vel_std.double() + stats.vel_mean.double()
+            )
+            np.testing.assert_allclose(
+                vel.numpy(), np.diff(window, axis=0)[::-1].transpose(1, 0, 2), atol=1e-9
+            )
+            wall = g.x[:, 2 * c :] * stats.wall_std.double() + stats.wall_mean.double()
+            np.testing.assert_allclose(
+                wall.numpy(), wall_distances_np(window[-1], bounds, stats.radius), atol=1e-9
+            )
+            edges = g.edge_attr * stats.edge_std.double() + stats.edge_mean.double()
+            ref = edge_attributes_np(window[-1], stats.radius)
+            assert len(edges) == len(ref), (k, t)
+            order = np.lexsort(ref.T[::-1])
+            ours = edges.numpy()
+            np.testing.assert_allclose(ours[np.lexsort(ours.T[::-1])], ref[order], atol=1e-9)
