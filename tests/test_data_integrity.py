@@ -437,7 +437,7 @@ def test_every_entry_point_verifies(tiny_runs, data_copy, tmp_path, monkeypatch)
            "--out", str(tmp_path / "sim.npz")]  # fmt: skip
     with pytest.raises(schema.SchemaError, match=changed):
         simulate.main(sim)
-    simulate.main([*sim, "--no-data-verify"])
+    simulate.main([*sim, "--data.verify", "false"])
     assert (tmp_path / "sim.npz").exists()
 
     monkeypatch.chdir(tmp_path)

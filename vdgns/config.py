@@ -20,6 +20,15 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 PRESETS = ("paper", "tiny")
 
 
+def boolean(text: str) -> bool:
+    """An option's ``true``/``false`` (``--data.verify false``, as jsonargparse spells it)."""
+    import argparse
+
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() in ("true", "1")
+
+
 def fit_files(
     model: str | None, preset: str, extra: Iterable[str | Path | None] = ()
 ) -> list[Path]:

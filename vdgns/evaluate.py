@@ -21,7 +21,7 @@ import os
 import sys
 
 from vdgns import tracking
-from vdgns.config import PRESETS
+from vdgns.config import PRESETS, boolean
 from vdgns.errors import UsageError
 
 #: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
@@ -57,12 +57,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     )
     p.add_argument(
         "--data.verify",
-        "--data-verify",
         dest="data_verify",
-        action=argparse.BooleanOptionalAction,
+        type=boolean,
         default=None,
-        help="check the data files' sha256 against metadata.json (default: the data module's, "
-        "on; cached per file version); --no-data.verify trusts them unread",
+        metavar="BOOL",
+        help="check the data files' sha256 against metadata.json (default true, cached per file "
+        "version); false trusts them unread",
     )
     p.add_argument(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"

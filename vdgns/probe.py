@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from sklearn.metrics import confusion_matrix
 
 from vdgns import tracking
+from vdgns.config import boolean
 from vdgns.data import schema
 from vdgns.data.appearance import KINDS, AppearanceConfig
 from vdgns.data.dataset import DataError, StateDataset, resolve_root
@@ -125,12 +126,6 @@ def _int_list(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x.strip()]
 
 
-def _bool(text: str) -> bool:
-    if text.lower() not in ("true", "false", "1", "0"):
-        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return text.lower() in ("true", "1")
-
-
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m vdgns.probe",
@@ -148,7 +143,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument(
         "--data.verify",
         dest="verify",
-        type=_bool,
+        type=boolean,
         default=True,
         metavar="BOOL",
         help="check the files' sha256 against metadata.json (cached per file version); false "
@@ -184,7 +179,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         )
     p.add_argument("--data.appearance.kind", dest="ap_kind", choices=KINDS, default=None)
     p.add_argument(
-        "--data.appearance.mirror", dest="ap_mirror", type=_bool, default=None, metavar="BOOL"
+        "--data.appearance.mirror", dest="ap_mirror", type=boolean, default=None, metavar="BOOL"
     )
     p.add_argument("--data.appearance.backgrounds", dest="ap_backgrounds", default=None)
     p.add_argument(

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from vdgns import tracking
+from vdgns.config import boolean
 from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
 
@@ -615,12 +616,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--data.verify",
-        "--data-verify",
         dest="data_verify",
-        action=argparse.BooleanOptionalAction,
+        type=boolean,
         default=None,
-        help="check the data files' sha256 against metadata.json (default on, cached per file "
-        "version); --no-data.verify trusts them unread",
+        metavar="BOOL",
+        help="check the data files' sha256 against metadata.json (default true, cached per file "
+        "version); false trusts them unread",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
