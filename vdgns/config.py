@@ -29,6 +29,28 @@ def boolean(text: str) -> bool:
     return text.lower() in ("true", "1")
 
 
+def add_data_arguments(parser, verify: bool = True) -> None:
+    """``--data.root`` (``--data-root``; default: the run's) and, with ``verify``,
+    ``--data.verify``: the options of a command that reads a trained run's data set."""
+    parser.add_argument(
+        "--data.root",
+        "--data-root",
+        dest="data_root",
+        default=None,
+        help="data folder (default: the run's data.root)",
+    )
+    if verify:
+        parser.add_argument(
+            "--data.verify",
+            dest="data_verify",
+            type=boolean,
+            default=None,
+            metavar="BOOL",
+            help="check the data files' sha256 against metadata.json (default true, cached per "
+            "file version); false trusts them unread",
+        )
+
+
 def fit_files(
     model: str | None, preset: str, extra: Iterable[str | Path | None] = ()
 ) -> list[Path]:

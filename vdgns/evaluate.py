@@ -21,7 +21,7 @@ import os
 import sys
 
 from vdgns import tracking
-from vdgns.config import PRESETS, boolean
+from vdgns.config import PRESETS, add_data_arguments
 from vdgns.errors import UsageError
 
 #: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
@@ -48,22 +48,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         help=f"MLflow store (default $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
     )
     p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
-    p.add_argument(
-        "--data.root",
-        "--data-root",
-        dest="data_root",
-        default=None,
-        help="data folder (default: the run's data.root)",
-    )
-    p.add_argument(
-        "--data.verify",
-        dest="data_verify",
-        type=boolean,
-        default=None,
-        metavar="BOOL",
-        help="check the data files' sha256 against metadata.json (default true, cached per file "
-        "version); false trusts them unread",
-    )
+    add_data_arguments(p)
     p.add_argument(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
     )

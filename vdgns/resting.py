@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vdgns.config import add_data_arguments
+
 #: A state is at rest when no particle moves more than this (box units per frame) at ``start``.
 REST_SPEED = 1e-4
 #: A pile stays at rest when no particle moves more than this times the solver's own motion.
@@ -249,13 +251,7 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
     p.add_argument("--materials", nargs="+", default=["sand", "snow"])
     p.add_argument("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
     p.add_argument("--steps", type=int, default=300, help="predicted frames (default 300)")
-    p.add_argument(
-        "--data.root",
-        "--data-root",
-        dest="data_root",
-        default=None,
-        help="data folder (default: the run's)",
-    )
+    add_data_arguments(p, verify=False)
     p.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
     p.add_argument("--mlflow.tracking_uri", "--tracking-uri", dest="tracking_uri", default=None)
     args = p.parse_args(argv)

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from vdgns import tracking
-from vdgns.config import boolean
+from vdgns.config import add_data_arguments
 from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
 
@@ -607,22 +607,7 @@ def _parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
     )
     p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
-    p.add_argument(
-        "--data.root",
-        "--data-root",
-        dest="data_root",
-        default=None,
-        help="data set of --test-* (default: the run's)",
-    )
-    p.add_argument(
-        "--data.verify",
-        dest="data_verify",
-        type=boolean,
-        default=None,
-        metavar="BOOL",
-        help="check the data files' sha256 against metadata.json (default true, cached per file "
-        "version); false trusts them unread",
-    )
+    add_data_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     p.add_argument(
