@@ -44,14 +44,13 @@ trainer:
         walls: true               # the solver's walls in the integrator (docs/results.md, Rollouts)
     - class_path: vdgns.evaluation.callbacks.NoiseRobustness   # Figure 1 top-left
       init_args:
-        levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
+        # levels: the paper's, vdgns.evaluation.studies.NOISE_LEVELS (fractions of the training noise)
         state_stride: 10
     - class_path: vdgns.evaluation.callbacks.LatentSpace       # Figure 1 top-right (VDGNS)
       init_args:
         quantile: 0.85
     - class_path: vdgns.evaluation.callbacks.Silhouette        # Figure 1 bottom-left (VDGNS)
-      init_args:
-        lengths: [5, 10, 20, 40, 80]
+      init_args: {}               # lengths: the paper's, vdgns.evaluation.studies.VIDEO_LENGTHS (frames)
     - class_path: vdgns.evaluation.callbacks.EncodingProbe     # P of unseen videos (VDGNS): classifiers
       init_args:                                    # fitted on train videos' P, scored on test's
         k: 5                      # neighbours of the k-NN vote

@@ -37,15 +37,14 @@ trainer:
         walls: true
     - class_path: vdgns.evaluation.callbacks.NoiseRobustness
       init_args:
-        levels: [0.0, 0.1, 0.25, 0.5, 1.0, 2.0]
+        # levels: the paper's, vdgns.evaluation.studies.NOISE_LEVELS (fractions of the training noise)
         state_stride: 60
     - class_path: vdgns.evaluation.callbacks.LatentSpace
       init_args:
         quantile: 0.85
         grid_size: 50
     - class_path: vdgns.evaluation.callbacks.Silhouette
-      init_args:
-        lengths: [5, 10, 20, 40, 80]
+      init_args: {}               # lengths: the paper's, vdgns.evaluation.studies.VIDEO_LENGTHS (frames)
     - class_path: vdgns.evaluation.callbacks.EncodingProbe
       init_args:
         k: 5

@@ -964,5 +964,7 @@ def default_callbacks(
     for entry in entries:
         module, _, cls = entry["class_path"].rpartition(".")
         if module == __name__:
-            out.append(getattr(importlib.import_module(module), cls)(**entry.get("init_args", {})))
+            out.append(
+                getattr(importlib.import_module(module), cls)(**(entry.get("init_args") or {}))
+            )
     return out
