@@ -459,7 +459,7 @@ def bench_training(dm, raws: list[dict], shapes: dict, args) -> dict:
     ``shapes``: the mm shapes (m, k, n) whose rate sets the floor, ``{"gns": [...], "video":
     [...]}``; their rate is measured between the rounds of the compute step.
     """
-    from vdgns.models.simulator import VDGNS, Baseline
+    from vdgns.models.simulator import TABLE2, VDGNS, Baseline
 
     batches = [dm.make_batch(r, dm.noise) for r in raws]
     bs = len(raws[0]["material"])
@@ -469,7 +469,7 @@ def bench_training(dm, raws: list[dict], shapes: dict, args) -> dict:
     out = {"batch_size": bs, "video_frames": frames, "nodes": n_nodes, "edges": n_edges}
     for name, cls in (("vdgns", VDGNS), ("baseline", Baseline)):
         torch.manual_seed(0)
-        model = cls()
+        model = VDGNS(video_encoder=TABLE2) if cls is VDGNS else cls()  # Table 2's encoder
         model.set_stats(dm.stats)
         opt = make_optimizer(model)
         for b in batches[:2]:
@@ -527,13 +527,13 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
     VDGNS (Table 2 encoder) with each product beside the baseline's step. Dense, sparse and
     baseline run interleaved batch by batch, so all three see the same machine load.
     """
-    from vdgns.models.simulator import VDGNS, Baseline
+    from vdgns.models.simulator import TABLE2, VDGNS, Baseline
     from vdgns.models.video_sparse import SPARSE_MAX_DENSITY, first_layer, plan_frames
 
     videos = [r["video"].reshape(*r["video"].shape[:2], -1) for r in raws]
     plans = [plan_frames(v) for v in videos]
     torch.manual_seed(0)
-    models = {"vdgns": VDGNS(), "baseline": Baseline()}
+    models = {"vdgns": VDGNS(video_encoder=TABLE2), "baseline": Baseline()}
     for m in models.values():
         m.set_stats(dm.stats)
     opts = {k: make_optimizer(m) for k, m in models.items()}
@@ -1019,7 +1019,7 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> dict:
     """Every measurement; returns the results dictionary."""
     from vdgns.data.datamodule import VideoStateDataModule
-    from vdgns.models.simulator import VDGNS
+    from vdgns.models.simulator import TABLE2, VDGNS
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -1058,7 +1058,7 @@ def run(args: argparse.Namespace) -> dict:
     print("(c) rollouts ...", flush=True)
     with CpuShare() as share:
         torch.manual_seed(0)
-        model = VDGNS()
+        model = VDGNS(video_encoder=TABLE2)
         model.set_stats(dm.stats)
         opt = make_optimizer(model)
         for b in [dm.make_batch(r, dm.noise) for r in raws]:

@@ -12,7 +12,7 @@ import torch
 from tests.conftest import bare_trainer
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
-from vdgns.models.simulator import VDGNS, Baseline
+from vdgns.models.simulator import TABLE2, VDGNS, Baseline
 
 
 def test_gradients_reach_the_video_encoder(dm):
@@ -95,7 +95,7 @@ def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
     gets the same P alone as in a batch); checkpoints keep it; without it the keys are the
     paper's."""
     L.seed_everything(0)
-    model = VDGNS(encoding_norm=True)
+    model = VDGNS(encoding_norm=True, video_encoder=TABLE2)
     raw = next(iter(dm.train_dataloader()))
     video = raw["video"]
     model.train()
@@ -114,7 +114,7 @@ def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
     assert raw_p.std(0).max() < 0.5  # the encoder's own P is small; the standardised one is not
     path = tmp_path / "norm.ckpt"
     torch.save({"state_dict": model.state_dict()}, path)
-    again = VDGNS(encoding_norm=True)
+    again = VDGNS(encoding_norm=True, video_encoder=TABLE2)
     again.load_state_dict(torch.load(path)["state_dict"])
     assert torch.equal(again.encoding_norm.running_var, model.encoding_norm.running_var)
     assert not any("encoding_norm" in k for k in VDGNS().state_dict())

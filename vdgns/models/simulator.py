@@ -49,31 +49,37 @@ class GNSConfig:
 
 @dataclass
 class VideoEncoderConfig:
-    """Video encoder sizes (paper Table 2 by default).
+    """Video encoder sizes and inputs: the defaults are what ``vdgns.fit`` trains (motion maps,
+    docs/results.md); :data:`TABLE2` is the paper's Table 2 encoder.
 
     Args:
-        frame_layers: per-frame MLP widths after flattening 64x64x3 (256, 192, 192), tanh.
+        frame_layers: per-frame MLP widths (256, 192, 192), tanh.
         lstm_input: linear projection of each frame code before the LSTM (32).
         lstm_hidden: LSTM hidden size (32).
-        pixel_offset: the frames enter as ``pixels / 255 - pixel_offset``: 0.5 in
-            ``conf/model/vdgns.yaml`` (centred, which keeps Adam from moving all weights of the
-            12288-input layer together and the encoder from collapsing to one P); 0, the class
-            default, is the authors' [0, 1] and what checkpoints made before the option load with.
-        inputs: ``frames`` (Table 2), ``differences`` (frame differences), ``both``, or
-            ``motion`` (binary maps of where the frame changed: appearance drops out).
+        pixel_offset: the frames enter as ``pixels / 255 - pixel_offset``: 0.5 centres them,
+            which keeps Adam from moving all weights of a 12288-input layer together and the
+            encoder from collapsing to one P; 0 is the authors' [0, 1].
+        inputs: ``motion`` (binary maps of where the frame changed: appearance drops out),
+            ``frames`` (Table 2), ``differences`` (frame differences) or ``both``.
         motion_threshold: pixel change in [0, 1] that counts as motion.
-        pool: average ``pool x pool`` pixel blocks before the frame encoder (1: Table 2).
+        pool: average ``pool x pool`` pixel blocks before the frame encoder (4: 16x16 maps;
+            1: Table 2's 64x64x3 = 12288 inputs).
         conv_channels: 3x3 stride-2 convolutions before the frame MLP (empty: Table 2).
     """
 
     frame_layers: list[int] = field(default_factory=lambda: [256, 192, 192])
     lstm_input: int = 32
     lstm_hidden: int = 32
-    pixel_offset: float = 0.0
-    inputs: str = "frames"
-    pool: int = 1
+    pixel_offset: float = 0.5
+    inputs: str = "motion"
+    pool: int = 4
     conv_channels: list[int] = field(default_factory=list)
     motion_threshold: float = 0.02
+
+
+#: The paper's Table 2 encoder: the MLP on the raw 64x64x3 frames in [0, 1]. Also what a
+#: checkpoint made before an option existed had for it (:func:`vdgns.tracking.load_model`).
+TABLE2 = VideoEncoderConfig(pixel_offset=0.0, inputs="frames", pool=1)
 
 
 def material_weights(scale: Tensor, count: Tensor, balance: float) -> Tensor:

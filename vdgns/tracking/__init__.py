@@ -205,7 +205,15 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
             f"{name} is a {kind} checkpoint but run {run_id} is a {tag} run: pass a checkpoint "
             f"of this run, or the run id of that checkpoint"
         )
-    return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False)
+    extra = {}
+    encoder = (ckpt.get("hyper_parameters") or {}).get("video_encoder")
+    if isinstance(encoder, dict):  # options added since the checkpoint: the values it had then
+        from dataclasses import asdict
+
+        from vdgns.models.simulator import TABLE2
+
+        extra["video_encoder"] = {**asdict(TABLE2), **encoder}
+    return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False, **extra)
 
 
 def _load_checkpoint_artifact(uri: str, run_id: str, tag: str | None, device: str):
