@@ -75,16 +75,16 @@ def test_backgrounds(root: Path) -> list[str]:
 def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarray:
     """Six numbers per trajectory from its true particle positions: the final extent in x and y,
     their ratio, and the mean speed, mean |acceleration| and late mean speed after ``first_frame``."""
-    with h5py.File(schema.split_path(root, split), "r") as f:
-        rows = []
-        for k in schema.validate(schema.split_path(root, split)).names:
-            p = schema.read(f[k]["position"])
-            v = np.diff(p[first_frame:], axis=0)
-            w, h = np.ptp(p[-1, :, 0]), np.ptp(p[-1, :, 1])
-            late = np.abs(v[-len(v) // 3 :]).mean()
-            rows.append(
-                [w, h, h / max(w, 1e-6), np.abs(v).mean(), np.abs(np.diff(v, axis=0)).mean(), late]
-            )
+    ds = StateDataset(schema.split_path(root, split), history=1, first_frame=0, pairing="any")
+    rows = []
+    for k in range(ds.n_traj):
+        p = ds.read_positions(k)
+        v = np.diff(p[first_frame:], axis=0)
+        w, h = np.ptp(p[-1, :, 0]), np.ptp(p[-1, :, 1])
+        late = np.abs(v[-len(v) // 3 :]).mean()
+        rows.append(
+            [w, h, h / max(w, 1e-6), np.abs(v).mean(), np.abs(np.diff(v, axis=0)).mean(), late]
+        )
     return np.array(rows)
 
 
