@@ -3,8 +3,8 @@
 
 Re-runs the paper's evaluation (:mod:`vdgns.evaluation.callbacks`) on a trained run and logs it into that
 same MLflow run: the model is the run's logged model (``runs:/ID/model``; else its best
-checkpoint artifact) or ``--checkpoint``; the data folder is the run's ``data.root`` parameter
-unless given, with the run's other ``data.*`` settings; the evaluation sizes are those of the
+checkpoint artifact) or ``--checkpoint``; the data module is the run's, rebuilt from the ``data``
+section of its logged ``config.yaml`` (``--data.root`` moves it); the evaluation sizes are those of the
 preset (the run's ``preset`` tag by default) in ``conf/fit/``, or of the ``trainer.callbacks``
 list of ``--config``. Examples::
 
