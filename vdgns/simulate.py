@@ -241,6 +241,8 @@ class TrainedRun:
     tags: dict[str, str]
     metadata: dict  # the data set's metadata.json as logged with the run ({} if absent)
     metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
+    #: splits already opened and checked (:func:`_split`), by path
+    splits: dict = field(default_factory=dict, repr=False)
 
     @property
     def history(self) -> int:
@@ -300,7 +302,12 @@ def _split(trained: TrainedRun, path: Path):
     with the run's history and video length."""
     from vdgns.data.dataset import StateDataset
 
-    return StateDataset(path, trained.history, 0, trained.video_frames(), pairing="any")
+    key = str(path)
+    if key not in trained.splits:  # read and checked once, also for --test-video and --test-state
+        trained.splits[key] = StateDataset(
+            path, trained.history, 0, trained.video_frames(), pairing="any"
+        )
+    return trained.splits[key]
 
 
 def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None = None):
