@@ -113,13 +113,18 @@ def _config_json(cfg: dict) -> str:
 _HELD: dict[str, int] = {}
 
 
-def _holder(path: Path) -> str:
-    """Who holds the lock file ``path``, from what it wrote there."""
-    try:
-        info = json.loads(path.read_text())
-        return f"pid {info['pid']} on {info['host']}, {info['what']}"
-    except (OSError, ValueError, KeyError):
-        return "a process that has not written its pid yet"
+def _holder(path: Path, patience: float = 2.0) -> str:
+    """Who holds the lock file ``path``, from what it wrote there. A holder writes it right
+    after taking the lock: read again for up to ``patience`` seconds while it is still empty."""
+    deadline = time.monotonic() + patience
+    while True:
+        try:
+            info = json.loads(path.read_text())
+            return f"pid {info['pid']} on {info['host']}, {info['what']}"
+        except (OSError, ValueError, KeyError):
+            if time.monotonic() > deadline:
+                return "a process that has not written its pid yet"
+            time.sleep(0.02)
 
 
 @contextmanager
