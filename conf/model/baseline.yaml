@@ -10,5 +10,6 @@ model:
     residual: processor
   loss: normalized
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
+  phase_balance: false        # true (with material_balance): one weight per material within and after the first second
   lr: 1.0e-4
   lr_decay: 0.95

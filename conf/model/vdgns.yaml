@@ -22,5 +22,7 @@ model:
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
+  phase_balance: false        # true (with material_balance): one weight per material within and after the first second
+  material_supervision: 0.0   # weight of a cross-entropy telling the paired video's material from P; 0: the paper
   lr: 1.0e-4
   lr_decay: 0.95

@@ -190,18 +190,33 @@ class VideoStateDataModule(L.LightningDataModule):
     def test_dataloader(self) -> DataLoader:
         return self._loader(self.dataset("test"), train=False)
 
-    def material_target_scale(self) -> tuple[Tensor, Tensor]:
+    def material_target_scale(self, split_frame: int | None = None) -> tuple[Tensor, Tensor]:
         """Per material: the mean squared z-scored target acceleration over the training states
-        (z-scored with this data set's statistics), and the number of training states."""
+        (z-scored with this data set's statistics), and the number of training states.
+
+        ``split_frame``: the same, (2, materials), for the states from that frame on (row 0) and
+        before it (row 1), e.g. ``first_frame``: after the first second and within it."""
         ds = self.dataset("train")
-        mom = ds.target_moments
+        by_frame = ds.target_moments_by_frame
+        n_traj = np.bincount(ds.material_index, minlength=len(schema.MATERIALS))
+        if split_frame is None:
+            groups = [np.ones(len(ds.frames), bool)]
+        else:
+            later = ds.frames >= split_frame
+            groups = [later, ~later]
         mean = self.stats.acc_mean.double().numpy()
         std = self.stats.acc_std.double().numpy()
-        n = np.maximum(mom[:, :1], 1.0)
-        # E[((a - m) / s)^2] = (E[a^2] - 2 m E[a] + m^2) / s^2, per coordinate, then averaged
-        z2 = (mom[:, 3:5] / n - 2 * mean * mom[:, 1:3] / n + mean**2) / std**2
-        counts = np.bincount(ds.material_index, minlength=len(schema.MATERIALS)) * len(ds.frames)
-        return torch.from_numpy(z2.mean(1)), torch.from_numpy(counts)
+        scales, counts = [], []
+        for sel in groups:
+            mom = by_frame[:, sel].sum(1)
+            n = np.maximum(mom[:, :1], 1.0)
+            # E[((a - m) / s)^2] = (E[a^2] - 2 m E[a] + m^2) / s^2, per coordinate, then averaged
+            z2 = (mom[:, 3:5] / n - 2 * mean * mom[:, 1:3] / n + mean**2) / std**2
+            scales.append(z2.mean(1) * (mom[:, 0] > 0))
+            counts.append(n_traj * int(sel.sum()))
+        if split_frame is None:
+            return torch.from_numpy(scales[0]), torch.from_numpy(counts[0])
+        return torch.from_numpy(np.stack(scales)), torch.from_numpy(np.stack(counts))
 
     # ------------------------------------------------------------------ graphs on the device
     def stats_on(self, device: torch.device) -> Stats:

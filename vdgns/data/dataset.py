@@ -115,19 +115,19 @@ class StateDataset(Dataset):
         motion at all: :func:`vdgns.data.schema.check_positions`) would poison training silently:
         refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums,
         and gives the re-rendering its blob masks (made here once, shared by forked workers),
-        and the moments of the target accelerations per material (:attr:`target_moments`)."""
-        #: per material: number of target values (states x particles), their sum and sum of
-        #: squares per coordinate (float64), over this split's states
-        self.target_moments = np.zeros((len(schema.MATERIALS), 5))
+        and the moments of the target accelerations per material and frame (:attr:`target_moments_by_frame`)."""
+        #: per material and state frame (``self.frames``): number of target values (particles),
+        #: their sum and sum of squares per coordinate (float64), over this split's trajectories
+        self.target_moments_by_frame = np.zeros((len(schema.MATERIALS), len(self.frames), 5))
         t = self.frames
         with h5py.File(self.path, "r") as f:
             for k, name in enumerate(self.names):
                 position = schema.read(f[name]["position"])
                 acc = position[t + 1].astype(np.float64) - 2 * position[t] + position[t - 1]
-                row = self.target_moments[self.material_index[k]]
-                row[0] += acc.shape[0] * acc.shape[1]
-                row[1:3] += acc.sum((0, 1))
-                row[3:5] += np.square(acc).sum((0, 1))
+                rows = self.target_moments_by_frame[self.material_index[k]]
+                rows[:, 0] += acc.shape[1]
+                rows[:, 1:3] += acc.sum(1)
+                rows[:, 3:5] += np.square(acc).sum(1)
                 problem = schema.check_positions(position)
                 if problem:
                     raise DataError(
@@ -135,6 +135,11 @@ class StateDataset(Dataset):
                     )
                 if self.restyler is not None:
                     self.restyler.add_mask(k, position)
+
+    @property
+    def target_moments(self) -> np.ndarray:
+        """(materials, 5): :attr:`target_moments_by_frame` summed over the frames."""
+        return self.target_moments_by_frame.sum(1)
 
     def __len__(self) -> int:
         return self.n_traj * len(self.frames)

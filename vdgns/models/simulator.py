@@ -113,6 +113,11 @@ class Simulator(L.LightningModule):
             which after the first second is mostly elastic's (sand and snow are nearly at
             rest); 1: each material's error relative to its own scale counts the same. The
             weights are computed from the training set at the first fit and saved with the model.
+        phase_balance: with ``material_balance``, one weight per material and phase: the
+            training states whose window reaches before ``data.first_frame`` (the first second: the fall and the
+            impacts, in training with ``data.train_first_frame 0``) and those after it. Without it a
+            material's weight is set by its impacts, and its states at rest (sand, snow) count
+            for little: their error, the bias that makes a pile drift, is left unfitted.
     """
 
     model_name = "simulator"
@@ -128,8 +133,14 @@ class Simulator(L.LightningModule):
         lr: float = 1e-4,
         lr_decay: float = 0.95,
         material_balance: float = 0.0,
+        phase_balance: bool = False,
     ) -> None:
         super().__init__()
+        if phase_balance and not material_balance:
+            raise ValueError(
+                "model.phase_balance=true weights the materials' phases: set model.material_balance "
+                "too (1: every material's and phase's relative error the same)"
+            )
         if loss not in LOSSES:
             raise ValueError(f"model.loss={loss!r}: choose one of {LOSSES}")
         if not 0.0 <= material_balance <= 2.0:
@@ -150,6 +161,10 @@ class Simulator(L.LightningModule):
         self.register_buffer("stats_ready", torch.tensor(False))
         if material_balance:  # only then, so checkpoints of the pooled loss keep their keys
             self.register_buffer("material_weight", torch.ones(len(MATERIALS)))
+        if phase_balance:  # the weights of the first second's states, and its end: the first
+            # state frame the paper trains on (data.first_frame + history)
+            self.register_buffer("first_second_weight", torch.ones(len(MATERIALS)))
+            self.register_buffer("phase_frame", torch.tensor(0))
         self.val_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
         self.test_mse = nn.ModuleDict({m: MeanMetric() for m in MATERIALS})
 
@@ -177,7 +192,14 @@ class Simulator(L.LightningModule):
     def setup(self, stage: str) -> None:
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is not None and not bool(self.stats_ready):
-            if self.material_balance:
+            if self.hparams.get("phase_balance", False):
+                first = dm.hparams.first_frame + dm.hparams.history
+                scale, count = dm.material_target_scale(split_frame=first)
+                w = material_weights(scale.flatten(), count.flatten(), self.material_balance)
+                self.material_weight.copy_(w[: len(MATERIALS)])
+                self.first_second_weight.copy_(w[len(MATERIALS) :])
+                self.phase_frame.fill_(first)
+            elif self.material_balance:
                 scale, count = dm.material_target_scale()
                 self.material_weight.copy_(material_weights(scale, count, self.material_balance))
             self.set_stats(dm.stats)
@@ -216,14 +238,26 @@ class Simulator(L.LightningModule):
         else:
             sq = (stats.denormalise_acc(pred) - target).pow(2)
         if self.material_balance:
-            sq = sq * self.material_weight[batch.material[batch.graph.batch]].unsqueeze(1)
-        loss = sq.mean()
+            sq = sq * self.state_weight(batch)[batch.graph.batch].unsqueeze(1)
+        loss = sq.mean() + self.auxiliary_loss(batch, encoding)
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
         per_state = torch.zeros(batch.num_states, device=err.device).index_add_(
             0, batch.graph.batch, err
         )
         counts = torch.bincount(batch.graph.batch, minlength=batch.num_states).clamp(min=1)
         return loss, per_state / counts
+
+    def state_weight(self, batch) -> Tensor:
+        """(S,) loss weight of every state of the batch (``material_balance``)."""
+        w = self.material_weight[batch.material]
+        if self.hparams.get("phase_balance", False):
+            early = batch.frame.to(w.device) < self.phase_frame
+            w = torch.where(early, self.first_second_weight[batch.material], w)
+        return w
+
+    def auxiliary_loss(self, batch, encoding: Tensor) -> Tensor | float:
+        """A term added to the GNS loss (none here)."""
+        return 0.0
 
     def training_step(self, batch, batch_idx: int) -> Tensor:
         loss, _ = self.model_step(batch)
@@ -288,6 +322,12 @@ class VDGNS(Simulator):
             sees it (a ``BatchNorm1d`` without scale and shift; running statistics in
             evaluation), so that P cannot shrink to a constant the GNS ignores. ``False``: the
             paper's P, the encoder's tanh output as it is.
+        phase_balance: see :class:`Simulator`.
+        material_supervision: weight of a cross-entropy that asks a linear classifier to tell
+            the paired video's material from P, added to the training loss. It uses no label
+            the paper's training does not: the class-matched pairing already draws each video
+            by the state's material. 0: the paper, P learned through the GNS loss alone, which
+            asks P for little of the material (docs/results.md).
     """
 
     model_name = "vdgns"
@@ -305,8 +345,17 @@ class VDGNS(Simulator):
         encoder_lr: float | None = None,
         material_balance: float = 0.0,
         encoding_norm: bool = False,
+        phase_balance: bool = False,
+        material_supervision: float = 0.0,
     ) -> None:
-        super().__init__(gns, encoding_dim, history, loss, lr, lr_decay, material_balance)
+        super().__init__(
+            gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
+        )
+        if material_supervision < 0:
+            raise ValueError(
+                f"model.material_supervision={material_supervision}: choose a weight >= 0 "
+                f"(0: the paper, P learned through the GNS loss alone)"
+            )
         ve = (
             video_encoder
             if isinstance(video_encoder, VideoEncoderConfig)
@@ -316,6 +365,8 @@ class VDGNS(Simulator):
         self.video_encoder = VideoEncoder(encoding_dim=encoding_dim, **asdict(ve))
         if encoding_norm:  # only then, so checkpoints without it keep their keys
             self.encoding_norm = nn.BatchNorm1d(encoding_dim, eps=ENCODING_NORM_EPS, affine=False)
+        if material_supervision:  # only then, so checkpoints without it keep their keys
+            self.material_head = nn.Linear(encoding_dim, len(MATERIALS))
 
     def param_groups(self) -> list[dict]:
         """One group at ``lr``, or with ``encoder_lr`` the video encoder in a group of its own
@@ -346,6 +397,18 @@ class VDGNS(Simulator):
     def physical_encoding(self, batch) -> Tensor:
         return self.encode_video(batch.video)
 
+    def auxiliary_loss(self, batch, encoding: Tensor) -> Tensor | float:
+        """In training, ``material_supervision`` x the cross-entropy of a linear classifier of the
+        paired video's material from P (logged as ``train/material_ce``); ``val/loss`` and the
+        checkpoint choice stay the GNS loss alone."""
+        weight = self.hparams.get("material_supervision", 0.0)
+        if not weight or not self.training:
+            return 0.0
+        ce = F.cross_entropy(self.material_head(encoding), batch.video_material)
+        if self._trainer is not None:
+            self.log("train/material_ce", ce, batch_size=batch.num_states)
+        return weight * ce
+
 
 class Baseline(Simulator):
     """The paper's baseline: the same GNS with P = one-hot material class (4 values)."""
@@ -361,8 +424,11 @@ class Baseline(Simulator):
         lr: float = 1e-4,
         lr_decay: float = 0.95,
         material_balance: float = 0.0,
+        phase_balance: bool = False,
     ) -> None:
-        super().__init__(gns, len(MATERIALS), history, loss, lr, lr_decay, material_balance)
+        super().__init__(
+            gns, len(MATERIALS), history, loss, lr, lr_decay, material_balance, phase_balance
+        )
         self.save_hyperparameters(logger=False)
 
     def one_hot(self, material: Tensor) -> Tensor:
