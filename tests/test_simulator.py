@@ -1,5 +1,5 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
-its gradients, ``material_balance``, ``encoding_norm``, models pickled before the newer
+its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``, ``encoding_norm``, models pickled before the newer
 options, and a few hundred training steps lowering the loss."""
 
 from __future__ import annotations
@@ -87,6 +87,84 @@ def test_material_balance_weights_each_material_by_its_scale(tiny_data, tmp_path
     assert "material_weight" not in Baseline().state_dict()  # the pooled loss keeps its keys
     with pytest.raises(ValueError, match="material_balance"):
         Baseline(material_balance=-1.0)
+
+
+def test_phase_balance_weights_each_material_and_phase(tiny_data, tmp_path):
+    """``model.phase_balance``: with the first second in training, one weight per material
+    within the first second and one after it, each group's mean squared target times its weight
+    the same; a state takes its phase's weight by its frame; checkpoints keep them."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8, train_first_frame=0)
+    dm.setup("fit")
+    split = dm.hparams.first_frame + dm.hparams.history
+    scale, count = dm.material_target_scale(split_frame=split)
+    assert scale.shape == count.shape == (2, 4)
+    ds = dm.dataset("train")
+    z2 = {}
+    for i in range(len(ds)):
+        k, t = ds.state(i)
+        w = ds.read_window(k, t).astype(np.float64)
+        acc = w[-1] - 2 * w[-2] + w[-3]
+        z = (acc - dm.stats.acc_mean.double().numpy()) / dm.stats.acc_std.double().numpy()
+        z2.setdefault((int(t < split), ds.material_index[k]), []).append(np.square(z))
+    for (phase, m), v in z2.items():
+        np.testing.assert_allclose(scale[phase, m].item(), np.concatenate(v).mean(), rtol=1e-9)
+        assert count[phase, m] == len(v)
+    # the pooled scale is the two phases' together
+    pooled, _ = dm.material_target_scale()
+    np.testing.assert_allclose(pooled, (scale * count).sum(0) / count.sum(0), rtol=1e-9)
+
+    model = Baseline(lr=1e-3, material_balance=1.0, phase_balance=True)
+    trainer = bare_trainer(2)
+    trainer.fit(model, datamodule=dm)
+    w = torch.stack([model.material_weight, model.first_second_weight]).double()
+    np.testing.assert_allclose((w * count).sum() / count.sum(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose((w * scale).numpy(), (w * scale)[0, 0].item(), rtol=1e-5)
+    assert (model.first_second_weight < model.material_weight).all()  # impacts are larger
+    assert int(model.phase_frame) == split
+
+    picks = [ds.n_traj * j + k for k in range(ds.n_traj) for j in (0, len(ds.frames) - 1)]
+    batch = dm.make_batch(collate([ds[i] for i in picks]), stats=model.stats)
+    early = batch.frame < split
+    assert early.any() and (~early).any()
+    expect = torch.where(
+        early, model.first_second_weight[batch.material], model.material_weight[batch.material]
+    )
+    assert torch.equal(model.state_weight(batch), expect)
+
+    path = tmp_path / "phases.ckpt"
+    trainer.save_checkpoint(path)
+    again = Baseline.load_from_checkpoint(path, weights_only=False)
+    assert torch.equal(again.first_second_weight, model.first_second_weight)
+    assert "first_second_weight" not in Baseline(material_balance=1.0).state_dict()
+    with pytest.raises(ValueError, match="material_balance"):
+        Baseline(phase_balance=True)
+
+
+def test_material_supervision_trains_p_to_tell_the_material(dm):
+    """``model.material_supervision``: a linear classifier of the paired video's material from
+    P adds its cross-entropy to the training loss (its gradient reaches the encoder, not the
+    GNS); evaluation and ``val/loss`` keep the GNS loss alone."""
+    L.seed_everything(0)
+    model = VDGNS(material_supervision=0.5)
+    model.set_stats(dm.stats)
+    batch = dm.make_batch(next(iter(dm.train_dataloader())), dm.noise)
+    model.train()
+    loss, _ = model.model_step(batch)
+    with torch.no_grad():
+        p = model.physical_encoding(batch)
+        pred = model.predict_normalized(batch.graph, p)
+        gns = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2).mean()
+        ce = torch.nn.functional.cross_entropy(model.material_head(p), batch.video_material)
+    assert abs(loss.item() - (gns + 0.5 * ce).item()) < 1e-5 * loss.item()
+    loss.backward()
+    assert model.material_head.weight.grad.abs().sum() > 0
+    model.eval()
+    evaluated, _ = model.model_step(batch)
+    assert abs(evaluated.item() - gns.item()) < 1e-5 * gns.item()
+    assert "material_head.weight" not in VDGNS().state_dict()
+    with pytest.raises(ValueError, match="material_supervision"):
+        VDGNS(material_supervision=-1.0)
 
 
 def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
