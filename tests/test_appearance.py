@@ -75,7 +75,9 @@ def test_same_seed_same_videos_in_workers_and_epochs(tiny_data):
         assert torch.equal(raw["material"], raw["video_material"])
         assert (raw["trajectory"] != raw["video_trajectory"]).all()
     # the same pairing as with the stored videos, other pixels
-    plain = VideoStateDataModule(root=str(tiny_data), batch_size=4, seed=3)
+    plain = VideoStateDataModule(
+        root=str(tiny_data), batch_size=4, seed=3, appearance=AppearanceConfig(kind="stored")
+    )
     first = next(iter(plain.train_dataloader()))
     assert torch.equal(first["video_trajectory"], out[0][0]["video_trajectory"])
     assert not torch.equal(first["video"], out[0][0]["video"])

@@ -45,9 +45,6 @@ def test_the_code_defaults_are_the_trained_models():
         default = params[key].default
         if key in ("noise", "appearance"):
             conf = dict(value)
-            if key == "appearance":  # the one deliberate difference: the class keeps the
-                assert conf.pop("kind") == "random"  # paper's stored videos, fit re-renders
-                assert default.kind == "stored"
             assert {k: asdict(default)[k] for k in conf} == conf, key
         elif key != "root":
             assert default == value, key

@@ -16,13 +16,18 @@ from vdgns.data.dataset import PairedSampler
 from vdgns.models import semi_implicit_euler
 
 
+def pairing_codes(sampler: PairedSampler) -> np.ndarray:
+    """The pairing codes a sampler yields, without the style seeds of re-rendered videos."""
+    return np.array([c[0] if isinstance(c, tuple) else c for c in sampler])
+
+
 def test_class_matched_pairing(dm):
     ds = dm.dataset("train")
     sampler = PairedSampler(ds, seed=0)
     pairs = []
     for epoch in range(3):
         sampler.set_epoch(epoch)
-        codes = np.array(list(sampler))
+        codes = pairing_codes(sampler)
         state, video = np.divmod(codes, ds.n_traj)
         traj = state // len(ds.frames)
         assert np.array_equal(ds.material_index[traj], ds.material_index[video])  # same material
@@ -40,7 +45,7 @@ def test_class_matched_pairing(dm):
 def test_pairing_any_allows_own_trajectory(tiny_data):
     dm = VideoStateDataModule(root=str(tiny_data), pairing="any")
     ds = dm.dataset("train")
-    codes = np.array(list(PairedSampler(ds, seed=1)))
+    codes = pairing_codes(PairedSampler(ds, seed=1))
     state, video = np.divmod(codes, ds.n_traj)
     traj = state // len(ds.frames)
     assert np.array_equal(ds.material_index[traj], ds.material_index[video])
@@ -49,9 +54,9 @@ def test_pairing_any_allows_own_trajectory(tiny_data):
 
 def test_distributed_ranks_split_the_states(dm):
     ds = dm.dataset("train")
-    ranks = [list(PairedSampler(ds, seed=0, num_replicas=2, rank=r)) for r in (0, 1)]
+    ranks = [pairing_codes(PairedSampler(ds, seed=0, num_replicas=2, rank=r)) for r in (0, 1)]
     assert abs(len(ranks[0]) - len(ranks[1])) == 0
-    states = [set(np.array(r) // ds.n_traj) for r in ranks]
+    states = [set(r // ds.n_traj) for r in ranks]
     assert len(states[0] & states[1]) <= 1  # disjoint (but for the padding)
     assert len(states[0] | states[1]) == len(ds)
 

@@ -36,9 +36,9 @@ class AppearanceConfig:
     """How training videos look.
 
     Args:
-        kind: ``stored`` - the videos as ``make data`` rendered them (the paper); ``random`` -
-            every draw re-rendered from the stored positions with a random colour, opacity and
-            background (validation and test videos are never re-rendered).
+        kind: ``random`` (the default) - every draw re-rendered from the stored positions with
+            a random colour, opacity and background (validation and test videos are never
+            re-rendered); ``stored`` - the videos as ``make data`` rendered them (the paper).
         mirror: with ``random``, mirror half of the draws left-right.
         backgrounds: folder of photographs to draw backgrounds from; ``None``: the pool the data
             set was rendered with (its generator config).
@@ -46,7 +46,7 @@ class AppearanceConfig:
             drawn, so only the stored test videos that show them do: a stricter test.
     """
 
-    kind: str = "stored"
+    kind: str = "random"
     mirror: bool = True
     backgrounds: str | None = None
     held_out_backgrounds: int = 0
