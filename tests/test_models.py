@@ -281,6 +281,81 @@ def test_fast_path_equals_reference_layers_when_not_factorable(kwargs: dict) -> 
     _assert_fast_path_is_the_reference(model, _graph(n=9, seed=6))
 
 
+def _sorted_graph(n: int = 40, seed: int = 0):
+    """A random graph with its edges sorted by receiver, then sender (as radius_graph gives
+    them): nodes 0 and n - 1 receive no edge, node n // 2 receives more than a run of 16."""
+    gen = torch.Generator().manual_seed(seed)
+    receivers = torch.randint(1, n - 1, (6 * n,), generator=gen)
+    receivers[:40] = n // 2
+    senders = torch.randint(0, n, (6 * n,), generator=gen)
+    order = torch.argsort(receivers * n + senders)
+    edge_index = torch.stack([senders[order], receivers[order]])
+    x = torch.randn(n, 14, generator=gen)
+    return x, edge_index, torch.randn(edge_index.shape[1], 3, generator=gen)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"hidden_layers": 2},
+        {"hidden_size": [6, 5]},
+        {"residual": "none"},
+        {"activation": "relu"},
+    ],
+)
+def test_inference_in_runs_equals_reference(kwargs: dict) -> None:
+    """Without gradients the factored path runs the edges in runs cut between receivers: the
+    node latents of the reference layers for any run size (one edge, 16, all), with nodes that
+    receive nothing and a node with more edges than a run, and with its buffer kept between
+    calls of different sizes (reuse_buffers)."""
+    torch.manual_seed(5)
+    model = GNS(**kwargs)
+    model.sparse = True  # the CSR products, which the run path needs, on a small graph
+    x, edge_index, edge_attr = _sorted_graph()
+    plan = edge_plan(edge_index, len(x), torch.float32, sparse=True)
+    runs = plan.runs(16)
+    assert len(runs) > 10 and runs[0][0] == 0 and runs[-1][1] == len(x)
+    assert [r[2] for r in runs[1:]] == [r[3] for r in runs[:-1]]  # consecutive, every edge once
+    assert max(e1 - e0 for _, _, e0, e1, _ in runs) >= 40  # node n // 2 in one run of its own
+    with torch.no_grad():
+        node = model.node_encoder(x)
+        edge = model.edge_encoder(edge_attr)
+        reference = node
+        for block in model.processor:
+            reference, edge = block(reference, edge_index, edge)
+        for run_edges in (1, 16, edge_index.shape[1]):
+            out = factored.process(model, node, edge_index, edge_attr, run_edges=run_edges)
+            torch.testing.assert_close(out, reference, atol=1e-6, rtol=1e-5)
+        model.fast = False
+        full = model(x, edge_index, edge_attr)
+        model.fast = True
+        small = _sorted_graph(n=20, seed=1)
+        with factored.reuse_buffers():
+            for graph, expected in [((x, edge_index, edge_attr), full), (small, None)] * 2:
+                out = model(*graph)
+                if expected is not None:
+                    torch.testing.assert_close(out, expected, atol=1e-6, rtol=1e-5)
+            assert factored._KEPT.get()  # the run path ran and kept its buffer
+        assert factored._KEPT.get() is None
+
+
+def test_inference_on_unsorted_edges_takes_the_whole_tensors() -> None:
+    """Edges not sorted by receiver have no runs: the forward takes the whole-tensor path, the
+    same function."""
+    torch.manual_seed(6)
+    model = GNS()
+    model.sparse = True
+    x, edge_index, edge_attr = _sorted_graph(seed=2)
+    perm = torch.randperm(edge_index.shape[1], generator=torch.Generator().manual_seed(0))
+    edge_index, edge_attr = edge_index[:, perm], edge_attr[perm]
+    assert edge_plan(edge_index, len(x), torch.float32, sparse=True).runs(16) is None
+    with torch.no_grad():
+        out = model(x, edge_index, edge_attr)
+        model.fast = False
+        torch.testing.assert_close(out, model(x, edge_index, edge_attr), atol=1e-6, rtol=1e-5)
+
+
 def test_plain_path_when_not_factorable() -> None:
     assert factored.factorable(GNS())
     assert not factored.factorable(GNS(layer_norm=True))

@@ -1,6 +1,7 @@
 """Rollouts: the walls in the integrator (by hand, with a constant-acceleration model, and on the
-real GNS path with a model trained a few steps on the tiny data), the rollout diagnostics, and
-graphs built from the model's own normalisation statistics."""
+real GNS path with a model trained a few steps on the tiny data), the fast inference path against
+the reference layers, the rollout diagnostics, and graphs built from the model's own
+normalisation statistics."""
 
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ import torch
 
 from tests.conftest import trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
-from vdgns.data.features import NoiseConfig, Stats, velocities
+from vdgns.data.features import NoiseConfig, Stats, build_graph, velocities
 from vdgns.evaluation import metrics, studies
+from vdgns.models import factored
 from vdgns.models.rollout import advance_window, rollout, wall_boundary
 from vdgns.models.simulator import Baseline
+from vdgns.models.sparse import edge_plan
 
 BOUNDS = torch.tensor([[0.0625, 0.9375], [0.0625, 0.9375]])
 
@@ -149,6 +152,44 @@ def test_rollout_diagnostics(baseline, dm):
             np.testing.assert_allclose(s["mean"], values[sel].mean(0))
     table = metrics.rollout_table_markdown(res.time, res.summary, res.diagnostics, at=(1.06, 9))
     assert "t = 1.06 s" in table and "t = 1.12 s" in table and table.count("| water |") == 3
+
+
+def _test_windows(dm) -> tuple[torch.Tensor, torch.Tensor]:
+    """The windows at the rollout start of every test trajectory, as one batch."""
+    ds = dm.dataset("test")
+    t0, c = dm.hparams.first_frame, dm.hparams.history
+    windows = [
+        torch.from_numpy(ds.read_positions(k, slice(t0 - c, t0 + 1))) for k in range(ds.n_traj)
+    ]
+    sizes = torch.tensor([w.shape[1] for w in windows])
+    window = torch.cat(windows, dim=1).transpose(0, 1).contiguous()
+    return window, torch.repeat_interleave(torch.arange(ds.n_traj), sizes)
+
+
+def test_rollout_in_runs_equals_the_reference_layers(baseline, dm):
+    """Every tiny test trajectory in one rollout (~39 k edges per step: the run path, five runs
+    of RUN_EDGES edges, its buffer kept between steps) gives the positions of the whole-tensor
+    fast path and of the reference layers (GNS.fast False), to float tolerance."""
+    window, batch = _test_windows(dm)
+    graph = build_graph(window, batch, baseline.stats)
+    plan = edge_plan(graph.edge_index, len(batch), torch.float32)
+    assert len(plan.runs(factored.RUN_EDGES)) >= 4
+    encoding = baseline.one_hot(torch.from_numpy(dm.dataset("test").material_index))
+    model = copy.deepcopy(baseline)
+    paths = {}
+    for name, fast, in_runs in [
+        ("runs", True, True),
+        ("whole", True, False),
+        ("ref", False, False),
+    ]:
+        model.gns.fast, model.gns.in_runs = fast, in_runs
+        paths[name] = rollout(model, window, batch, encoding, 20)
+    pos, diverged = paths["runs"]
+    assert not diverged.any() and torch.isfinite(pos).all()
+    assert (pos[-1] - window[:, -1]).abs().max() > 1e-3  # the particles moved
+    for name in ("whole", "ref"):
+        torch.testing.assert_close(pos, paths[name][0], atol=2e-6, rtol=0, msg=name)
+        assert torch.equal(diverged, paths[name][1])
 
 
 def _other_stats(stats: Stats) -> Stats:

@@ -17,22 +17,66 @@ gradients), with fewer products. Two rewrites of the reference layers:
   per step) and the sum at node ``i`` is :math:`W \sum_j h_{ij} + \deg(i)\, c`. That removes one
   ``(E, H) @ (H, latent)`` product in forward and two in backward per block, and the passes over
   its ``(E, latent)`` output.
+
+Without gradients (rollouts, evaluation; ``GNS.in_runs``) a factorable model on a CPU graph above
+the CSR threshold runs the edges in runs of :data:`RUN_EDGES` edges (:func:`_process_in_runs`):
+every edge op of a block (the gathers, the product, the activation, the sum at the receivers) goes
+over one run while it sits in the core's cache, and no ``(E, H)`` tensor but the hidden edge
+latents that the next block reads is allocated. Inside :func:`reuse_buffers` (a rollout's steps)
+even that one is kept from call to call. The same numbers up to rounding (``tests/test_models.py``,
+``tests/test_rollout.py``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
-from vdgns.models.sparse import EdgePlan, edge_first_layer, edge_plan, scatter_sum
+from vdgns.models.sparse import EdgePlan, _use_csr, edge_first_layer, edge_plan, scatter_sum
 
 if TYPE_CHECKING:
     from vdgns.models.gns import GNS, InteractionNetwork
 
-__all__ = ["block", "factorable", "factored_block", "process"]
+__all__ = ["RUN_EDGES", "block", "factorable", "factored_block", "process", "reuse_buffers"]
+
+#: Edges per run of the inference path: the (RUN_EDGES, 48) float32 tensors of a run (~1.5 MB)
+#: stay in a core's L2 cache; the measurement is in docs/benchmarks.md, "(c) Rollouts".
+RUN_EDGES = 8192
+
+#: The buffer :func:`reuse_buffers` keeps between calls (None outside it).
+_KEPT: contextvars.ContextVar[list | None] = contextvars.ContextVar("vdgns_kept", default=None)
+
+
+@contextlib.contextmanager
+def reuse_buffers() -> Iterator[None]:
+    """Inside, the inference path keeps its ``(E, H)`` edge buffer from one call to the next.
+
+    A fresh tensor of a rollout's size (~100 MB) is paid for in page faults at every step
+    (docs/benchmarks.md, "(c) Rollouts"); the rollout loop (:func:`vdgns.models.rollout.rollout`) runs its steps inside this context, and
+    the buffer is freed when it ends.
+    """
+    token = _KEPT.set([])
+    try:
+        yield
+    finally:
+        _KEPT.reset(token)
+
+
+def _edge_buffer(n_edges: int, width: int, like: Tensor) -> Tensor:
+    """An uninitialised ``(n_edges, width)`` tensor, the kept one inside :func:`reuse_buffers`."""
+    kept = _KEPT.get()
+    if kept is None:
+        return like.new_empty(n_edges, width)
+    numel = n_edges * width
+    if not kept or kept[0].numel() < numel or kept[0].dtype != like.dtype:
+        kept[:] = [like.new_empty(int(numel * 1.25))]  # room for the graph to grow a little
+    return kept[0][:numel].view(n_edges, width)
 
 
 def factorable(gns: GNS) -> bool:
@@ -45,16 +89,24 @@ def factorable(gns: GNS) -> bool:
     return plain and hidden and gns.residual != "block"
 
 
-def process(gns: GNS, node: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
+def process(
+    gns: GNS, node: Tensor, edge_index: Tensor, edge_attr: Tensor, run_edges: int = RUN_EDGES
+) -> Tensor:
     """Node latents ``(N, latent)`` after the edge encoder and the M blocks of ``gns``.
 
     Args:
-        gns: the model (its ``edge_encoder``, ``processor`` and ``sparse``).
+        gns: the model (its ``edge_encoder``, ``processor``, ``sparse`` and ``in_runs``).
         node: ``(N, latent)`` encoded nodes.
         edge_index: ``(2, E)`` long, row 0 senders, row 1 receivers.
         edge_attr: ``(E, edge_in)`` edge features.
+        run_edges: edges per run of the inference path (:func:`_process_in_runs`).
     """
     plan = edge_plan(edge_index, node.shape[0], node.dtype, gns.sparse)
+    inference = gns.in_runs and not torch.is_grad_enabled()
+    if inference and factorable(gns) and _use_csr(plan, node, edge_attr):
+        runs = plan.runs(run_edges)
+        if runs is not None and len(gns.processor) > 0:
+            return _process_in_runs(gns, node, edge_attr, plan, runs)
     if not factorable(gns):
         edge = gns.edge_encoder(edge_attr)
         for layer in gns.processor:
@@ -126,3 +178,62 @@ def _first_layer(
     sender = F.linear(x, w[:, lat : 2 * lat], bias)
     receiver = F.linear(x, w[:, 2 * lat :])
     return edge_first_layer(edge_in, edge_weight, sender, receiver, plan)
+
+
+def _process_in_runs(
+    gns: GNS, node: Tensor, edge_attr: Tensor, plan: EdgePlan, runs: list
+) -> Tensor:
+    """:func:`process` of a :func:`factorable` model without gradients, run by run of edges.
+
+    Per block and run ``e0 .. e1`` (received by nodes ``n0 .. n1``): the first layer (both
+    gathers in one ``embedding_bag``, the edge product added in place), the hidden layers, the
+    run's sum at its receivers (its CSR incidence matrix), and the run's hidden latents written
+    over the rows the block has just read (one ``(E, H)`` buffer for all blocks). The first block
+    computes the edge encoder's hidden layers on its run; the last one keeps nothing.
+    """
+    encoder, lat = gns.edge_encoder, gns.latent
+    weight, bias = encoder.linears[-1].weight, encoder.linears[-1].bias
+    hidden: Tensor | None = None  # (E, H) hidden latents of the previous block; None: encoder
+    n_nodes, n_edges = node.shape[0], edge_attr.shape[0]
+    blocks = list(gns.processor)
+    for k, layer in enumerate(blocks):
+        first, last = layer.edge_mlp.linears[0], layer.edge_mlp.linears[-1]
+        w_e, w = first.weight[:, :lat], first.weight
+        product = (w_e @ weight).t()
+        sender = F.linear(node, w[:, lat : 2 * lat], F.linear(bias, w_e, first.bias))
+        table = torch.cat([sender, F.linear(node, w[:, 2 * lat :])])
+        inner = layer.edge_mlp.layers[1:-1]
+        width = last.in_features
+        store = None
+        if k + 1 < len(blocks):
+            store = hidden if hidden is not None and hidden.shape[1] == width else None
+            store = _edge_buffer(n_edges, width, node) if store is None else store
+        summed = node.new_zeros(n_nodes, width)
+        for n0, n1, e0, e1, matrix in runs:
+            src = encoder.layers[:-1](edge_attr[e0:e1]) if hidden is None else hidden[e0:e1]
+            h = F.embedding_bag(plan.bags[e0:e1], table, mode="sum")
+            h = _hidden_layers(
+                inner, h.addmm_(src, product), None if store is None else store[e0:e1]
+            )
+            summed[n0:n1] = matrix @ h
+        aggregated = F.linear(summed, last.weight) + plan.degree * last.bias
+        node = layer.node_mlp(torch.cat([node, aggregated], dim=-1))
+        hidden, weight, bias = store, last.weight, last.bias
+    return node
+
+
+def _hidden_layers(layers: nn.Sequential, h: Tensor, out: Tensor | None) -> Tensor:
+    """``layers(h)`` on one run of edges, the result written into ``out`` when given.
+
+    A tanh runs in place (the last one straight into ``out``), which saves a pass over the run
+    and an allocation per run; other layers run as they are.
+    """
+    modules = list(layers)
+    for i, module in enumerate(modules):
+        dest = out if i == len(modules) - 1 else None
+        if isinstance(module, nn.Tanh):
+            h = torch.tanh(h, out=h if dest is None else dest)
+        else:
+            h = module(h)
+            h = h if dest is None else dest.copy_(h)
+    return h

@@ -135,6 +135,9 @@ class GNS(nn.Module):
     #: run the edge encoder and the processor through :func:`vdgns.models.factored.process`, the
     #: same function with fewer products (False: through the :class:`InteractionNetwork` blocks)
     fast: bool = True
+    #: without gradients, run the fast path over the edges in cache-sized runs
+    #: (:data:`vdgns.models.factored.RUN_EDGES`; False: over whole (E, H) tensors)
+    in_runs: bool = True
 
     def __init__(
         self,

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from vdgns.data.features import build_graph
 from vdgns.models import semi_implicit_euler
+from vdgns.models.factored import reuse_buffers
 
 #: Walls in the integrator by default (every rollout path: evaluation, simulate): chosen by
 #: the W1 over time of the same trained models with and without (docs/results.md, Rollouts).
@@ -91,26 +92,27 @@ def rollout(
     lo, hi = stats.bounds[:, 0] - reach, stats.bounds[:, 1] + reach
     window = window.clone()  # advanced in place below; the caller keeps its own
     alive = torch.arange(window.shape[0], device=window.device)  # nodes still simulated
-    for step in range(n_steps):
-        if alive.numel() == 0:
-            break
-        w, b = window[alive], batch[alive]
-        graph = build_graph(w, b, stats)
-        acc = model.predict_acceleration(graph, encoding)
-        pos, vel = semi_implicit_euler(graph.position, graph.velocity, acc)
-        if walls:
-            pos, vel, contact = wall_boundary(pos, vel, stats.bounds)
-        bad_node = ~torch.isfinite(pos).all(1) | (pos < lo).any(1) | (pos > hi).any(1)
-        bad = torch.zeros_like(diverged).index_fill_(0, b[bad_node], True)
-        degree = torch.bincount(b[graph.edge_index[1]], minlength=n_states)
-        size = torch.bincount(b, minlength=n_states).clamp(min=1)
-        bad |= degree > max_neighbours * size
-        diverged |= bad
-        keep = ~diverged[b]
-        if walls:
-            window[alive] = advance_window(w, pos, vel, contact)
-        else:
-            window[alive] = torch.cat([w[:, 1:], pos[:, None]], dim=1)
-        out[step, alive[keep]] = pos[keep]
-        alive = alive[keep]
+    with reuse_buffers():  # the GNS's edge buffer is kept from step to step
+        for step in range(n_steps):
+            if alive.numel() == 0:
+                break
+            w, b = window[alive], batch[alive]
+            graph = build_graph(w, b, stats)
+            acc = model.predict_acceleration(graph, encoding)
+            pos, vel = semi_implicit_euler(graph.position, graph.velocity, acc)
+            if walls:
+                pos, vel, contact = wall_boundary(pos, vel, stats.bounds)
+            bad_node = ~torch.isfinite(pos).all(1) | (pos < lo).any(1) | (pos > hi).any(1)
+            bad = torch.zeros_like(diverged).index_fill_(0, b[bad_node], True)
+            degree = torch.bincount(b[graph.edge_index[1]], minlength=n_states)
+            size = torch.bincount(b, minlength=n_states).clamp(min=1)
+            bad |= degree > max_neighbours * size
+            diverged |= bad
+            keep = ~diverged[b]
+            if walls:
+                window[alive] = advance_window(w, pos, vel, contact)
+            else:
+                window[alive] = torch.cat([w[:, 1:], pos[:, None]], dim=1)
+            out[step, alive[keep]] = pos[keep]
+            alive = alive[keep]
     return out, diverged

@@ -79,6 +79,41 @@ class EdgePlan:
             self._bags = torch.stack([self.senders, self.receivers + self.n_nodes], dim=1)
         return self._bags
 
+    def runs(self, size: int) -> list[tuple[int, int, int, int, Tensor]] | None:
+        """The edges in consecutive runs of about ``size``, cut between receivers, for the
+        chunked inference path (:func:`vdgns.models.factored.process`).
+
+        Returns ``(n0, n1, e0, e1, matrix)`` per run: nodes ``n0 .. n1 - 1`` receive exactly the
+        edges ``e0 .. e1 - 1``, and ``matrix`` is the ``(n1 - n0, e1 - e0)`` CSR incidence
+        matrix of that run (its scatter-sum; every run has edges, and nodes without any lie
+        inside a run as empty rows); ``None`` when the edges are not sorted by receiver
+        (:func:`vdgns.data.neighbors.radius_graph` sorts them) or the CSR products are off.
+        """
+        if not self.sparse or not bool((self.receivers[1:] >= self.receivers[:-1]).all()):
+            return None
+        crow = torch.zeros(self.n_nodes + 1, dtype=torch.long, device=self.receivers.device)
+        torch.cumsum(self._count, 0, out=crow[1:])
+        n_edges = self.receivers.numel()
+        marks = torch.arange(size, max(size, n_edges), size, device=crow.device)
+        cuts = torch.searchsorted(crow, marks, side="left").tolist()
+        nodes = sorted({0, self.n_nodes, *cuts})
+        starts = crow[nodes].tolist()
+        column = torch.arange(n_edges, device=crow.device)
+        ones = torch.ones(n_edges, dtype=self.dtype, device=crow.device)
+        out = []
+        with warnings.catch_warnings():  # "Sparse CSR tensor support is in beta state"
+            warnings.simplefilter("ignore", UserWarning)
+            for n0, n1, e0, e1 in zip(nodes[:-1], nodes[1:], starts[:-1], starts[1:]):
+                matrix = torch.sparse_csr_tensor(
+                    crow[n0 : n1 + 1] - e0,
+                    column[: e1 - e0],
+                    ones[: e1 - e0],
+                    size=(n1 - n0, e1 - e0),
+                    check_invariants=False,
+                )
+                out.append((n0, n1, e0, e1, matrix))
+        return out
+
     @property
     def by_receiver(self) -> Tensor:
         if self._by_receiver is None:
