@@ -55,6 +55,8 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ROOT = REPO / "data" / "paper"
 GRAPH_TARGET_MS = 1.0  # per state
 FLOOR_TARGET = 1.5  # compute step within 1.5x of the matmul floor
+ROLLOUT_TARGET = 2.0  # the 120-trajectory rollout step within 2x of its edge-MLP floor
+ROLLOUT_SIZES = (1, 8, 120)  # trajectories per batched rollout in the table of (c)
 AUTHORS_GRAPH_MS = 70.0
 
 
@@ -704,6 +706,156 @@ class SteadyModel:
         return -graph.velocity
 
 
+def mm_out_rate(m: int, k: int, n: int, rounds: int = 5) -> float:
+    """GFLOP/s of ``torch.mm`` of an (m, k) by a (k, n) float32 matrix into a kept output (the
+    rollout's product shape, without the page faults of a fresh output)."""
+    a, b, c = torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)
+    reps = max(1, int(2e8 // (2 * m * k * n)))
+    sec, _ = median_rounds(lambda: torch.mm(a, b, out=c), rounds, reps)
+    return 2 * m * k * n / sec / 1e9
+
+
+def spread(sizes: np.ndarray, n: int) -> list[int]:
+    """``n`` test trajectories: the median-sized one for 1, else every (len / n)-th (the split
+    lists the materials in turn, so each gets its share)."""
+    if n == 1:
+        return [int(np.argsort(sizes)[len(sizes) // 2])]
+    return list(range(0, len(sizes), max(1, len(sizes) // n)))[:n]
+
+
+def _step_parts(model, window: torch.Tensor, batch: torch.Tensor, enc: torch.Tensor) -> dict:
+    """Seconds of one step's parts at the rollout start: neighbour search, the whole graph build
+    (``build_graph``), the model's forward (``predict_acceleration``)."""
+    from vdgns.data.features import build_graph
+    from vdgns.data.neighbors import radius_graph
+    from vdgns.models.factored import reuse_buffers
+
+    stats = model.stats
+    out = {}
+    with torch.no_grad(), reuse_buffers():
+        model.predict_acceleration(build_graph(window, batch, stats), enc)  # the kept buffer
+        t0 = time.perf_counter()
+        radius_graph(window[:, -1].contiguous(), stats.radius, batch=batch, loop=True)
+        t1 = time.perf_counter()
+        graph = build_graph(window, batch, stats)
+        t2 = time.perf_counter()
+        model.predict_acceleration(graph, enc)
+        t3 = time.perf_counter()
+    out.update(neighbours=t1 - t0, graph=t2 - t1, forward=t3 - t2)
+    return out
+
+
+def forward_ops(model, window: torch.Tensor, batch: torch.Tensor, enc: torch.Tensor) -> dict:
+    """Self CPU seconds of the aten ops of one forward (``predict_acceleration``) at the rollout
+    start, the six largest by name and the rest together."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from vdgns.data.features import build_graph
+    from vdgns.models.factored import reuse_buffers
+
+    with torch.no_grad(), reuse_buffers():
+        graph = build_graph(window, batch, model.stats)
+        model.predict_acceleration(graph, enc)  # the kept buffer
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.predict_acceleration(graph, enc)
+    ops: dict[str, float] = {}
+    for ev in prof.events():
+        if ev.name.startswith("aten::"):
+            ops[ev.name] = ops.get(ev.name, 0.0) + ev.self_cpu_time_total / 1e6
+    top = dict(sorted(ops.items(), key=lambda kv: -kv[1])[:6])
+    top["other ops"] = sum(ops.values()) - sum(top.values())
+    return top
+
+
+def rollout_table(dm, model, steady, args) -> dict:
+    """Particle-steps per second of batched rollouts of 1, 8 and 120 test trajectories beside
+    the edge-MLP floor; for each, the step's parts and the whole-tensor path
+    (``GNS.in_runs = False``) against the run path, in interleaved rounds.
+
+    The floor: the FLOPs of the edge MLPs as ``GNS.forward`` computes them
+    (:func:`~benchmarks.flops.gns_computed_flops` with no nodes) at the ``torch.mm`` rate of the
+    ``(E, 48) @ (48, 48)`` product into a kept output, measured here; beside it the same FLOPs at
+    the rate of one run's product, ``(RUN_EDGES, 48) @ (48, 48)``, whose operands sit in the cache
+    (a stricter floor).
+    """
+    from vdgns.models.factored import RUN_EDGES
+    from vdgns.models.rollout import rollout
+
+    ds = dm.dataset("test")
+    sizes = np.array(ds.info.n_particles)
+    gns = model.gns
+    rows = []
+    for n in args.rollout_sizes:
+        trajs = spread(sizes, n)
+        window, batch, _ = test_states(dm, trajs)
+        enc, _ = encodings(model, dm, trajs)
+        graph_edges = _edges(model, window, batch)
+        steps = max(2, int(args.rollout_particle_steps // window.shape[0]))
+        steps = min(steps, args.rollout_steps)
+        rollout(steady, window, batch, enc, 2)  # warm-up
+        times: dict[str, list[float]] = {"whole": [], "runs": []}
+        parts: dict[str, list[dict]] = {"whole": [], "runs": []}
+        for _ in range(args.rollout_rounds):
+            for path in ("whole", "runs"):
+                gns.in_runs = path == "runs"
+                t0 = time.perf_counter()
+                rollout(steady, window, batch, enc, steps)
+                times[path].append((time.perf_counter() - t0) / steps)
+                parts[path].append(_step_parts(model, window, batch, enc))
+        ops = {}
+        if n == max(args.rollout_sizes):
+            for path in ("whole", "runs"):
+                gns.in_runs = path == "runs"
+                ops[path] = forward_ops(model, window, batch, enc)
+        gns.in_runs = True
+        step = {k: float(np.median(v)) for k, v in times.items()}
+        part = {
+            path: {k: float(np.median([p[k] for p in v])) for k in v[0]}
+            for path, v in parts.items()
+        }
+        edge_flops = gns_computed_flops(gns, 0, graph_edges)
+        rate = mm_out_rate(graph_edges, gns.latent, gns.latent)
+        floor = edge_flops / (rate * 1e9)
+        cached = mm_out_rate(min(graph_edges, RUN_EDGES), gns.latent, gns.latent)
+        rows.append(
+            {
+                "trajectories": len(trajs),
+                "particles": int(window.shape[0]),
+                "edges": graph_edges,
+                "steps": steps,
+                "rounds": args.rollout_rounds,
+                "step_s": step["runs"],
+                "step_s_whole": step["whole"],
+                "step_s_range": [float(min(times["runs"])), float(max(times["runs"]))],
+                "particle_steps_per_s": window.shape[0] / step["runs"],
+                "particle_steps_per_s_whole": window.shape[0] / step["whole"],
+                "ab_whole_over_runs": float(
+                    np.median(np.array(times["whole"]) / np.array(times["runs"]))
+                ),
+                "parts_s": part["runs"],
+                "parts_s_whole": part["whole"],
+                "forward_ops_s": ops,
+                "edge_gflop": edge_flops / 1e9,
+                "edge_gflop_architecture": gns_flops(gns, 0, graph_edges) / 1e9,
+                "gns_gflop_computed": gns_computed_flops(gns, window.shape[0], graph_edges) / 1e9,
+                "mm_gflops": rate,
+                "floor_s": floor,
+                "mm_gflops_in_cache": cached,
+                "floor_in_cache_s": edge_flops / (cached * 1e9),
+                "ratio_to_floor": step["runs"] / floor,
+                "ratio_to_floor_whole": step["whole"] / floor,
+            }
+        )
+    return {"rows": rows, "target_ratio": ROLLOUT_TARGET}
+
+
+def _edges(model, window: torch.Tensor, batch: torch.Tensor) -> int:
+    """Edges of the graph at the rollout start."""
+    from vdgns.data.features import build_graph
+
+    return int(build_graph(window, batch, model.stats).edge_index.shape[1])
+
+
 def bench_rollouts(dm, model, args) -> dict:
     """(c) rollout steps per second, single and batched, beside the MPM solver."""
     from vdgns.models.rollout import rollout
@@ -737,6 +889,7 @@ def bench_rollouts(dm, model, args) -> dict:
     out["batched_state_steps_per_s"] = len(everyone) * args.batched_steps / sec
     out["batched_300_steps_s_extrapolated"] = 300 * sec / args.batched_steps
     out["mpm"] = mpm_ground_truth(dm, everyone if args.mpm_batched else single, 300)
+    out["table"] = rollout_table(dm, model, steady, args)
     return out
 
 
@@ -813,6 +966,57 @@ def _appearance_lines(res: dict) -> list[str]:
         f"per batch against {a['stored_ms_per_batch']:.1f} ms stored, {a['extra_ms_per_batch']:+.1f} ms: "
         + ", ".join(f"{v:.0f} % of a {k} compute step" for k, v in share.items())
     ]
+
+
+def format_rollout_table(table: dict) -> list[str]:
+    """The particle-steps table of (c) and the step's parts."""
+    lines = [
+        "    batched rollouts beside the edge-MLP floor (the edge FLOPs GNS.forward computes at the "
+        "torch.mm rate of (E, 48) @ (48, 48));",
+        "    runs: the inference path in cache-sized runs of edges (GNS.in_runs, the default); "
+        "whole: on whole (E, 48) tensors, interleaved",
+        f"    {'trajectories':>12} {'particles':>9} {'edges':>8} {'ms/step':>8} "
+        f"{'particle-steps/s':>16} {'edge GFLOP':>10} {'mm GF/s':>7} {'floor ms':>8} "
+        f"{'x floor':>7} {'whole ms':>8} {'whole/runs':>10}",
+    ]
+    for row in table["rows"]:
+        lines.append(
+            f"    {row['trajectories']:>12} {row['particles']:>9} {row['edges']:>8} "
+            f"{1e3 * row['step_s']:>8.1f} {row['particle_steps_per_s']:>16.0f} "
+            f"{row['edge_gflop']:>10.2f} {row['mm_gflops']:>7.0f} {1e3 * row['floor_s']:>8.1f} "
+            f"{row['ratio_to_floor']:>7.2f} {1e3 * row['step_s_whole']:>8.1f} "
+            f"{row['ab_whole_over_runs']:>10.2f}"
+        )
+    lines.append(
+        "    in-cache floor (the same FLOPs at the rate of one run's (8192, 48) @ (48, 48)): "
+        + ", ".join(
+            f"{r['trajectories']}: {1e3 * r['floor_in_cache_s']:.1f} ms "
+            f"({r['mm_gflops_in_cache']:.0f} GF/s, {r['step_s'] / r['floor_in_cache_s']:.1f}x)"
+            for r in table["rows"]
+        )
+    )
+    big = table["rows"][-1]
+    lines.append(
+        f"    {big['trajectories']} trajectories within {table['target_ratio']:.0f}x of the floor: "
+        f"{'met' if big['ratio_to_floor'] <= table['target_ratio'] else 'NOT met'}"
+    )
+    for row in table["rows"]:
+        for path, key in (("runs", "parts_s"), ("whole", "parts_s_whole")):
+            p = row[key]
+            step = row["step_s" if path == "runs" else "step_s_whole"]
+            rest = step - p["graph"] - p["forward"]
+            lines.append(
+                f"    one step of {row['trajectories']} ({path}): neighbours "
+                f"{1e3 * p['neighbours']:.1f} ms, graph in all {1e3 * p['graph']:.1f} ms, GNS "
+                f"forward {1e3 * p['forward']:.1f} ms, rest of the step {1e3 * rest:.1f} ms"
+            )
+        for path, ops in row["forward_ops_s"].items():
+            lines.append(
+                f"    GNS forward of {row['trajectories']} ({path}) by op, self time: "
+                + ", ".join(f"{k.removeprefix('aten::')} {1e3 * v:.1f}" for k, v in ops.items())
+                + " ms"
+            )
+    return lines
 
 
 def format_report(res: dict) -> str:
@@ -929,29 +1133,7 @@ def format_report(res: dict) -> str:
         lines.append("       the fit draws other batches, whose sizes vary by +-40 %)")
     if "video_first_layer" in res:
         lines += ["", *format_video_first_layer(res["video_first_layer"])]
-    mp = r["mpm"]
-    lines += [
-        "",
-        "(c) rollout from t = 1 s: every step the graph and the GNS forward of VDGNS (weights "
-        "after a few steps),",
-        "    then the particles are held still (SteadyModel), so no state diverges and every "
-        f"graph keeps its size (diverged: {r['single_diverged']} single, "
-        f"{r['batched_diverged']} batched)",
-        f"    one trajectory ({r['single_particles']} particles): {r['single_steps']} steps in "
-        f"{r['single_s']:.2f} s = {r['single_steps_per_s']:.1f} steps/s",
-        f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} "
-        "particles): "
-        f"{r['batched_steps_per_s']:.2f} steps/s = {r['batched_state_steps_per_s']:.1f} "
-        f"trajectory-steps/s over {r['batched_steps']} steps; 300 steps EXTRAPOLATED: "
-        f"{r['batched_300_steps_s_extrapolated']:.0f} s",
-        f"    MPM solver, same disc, 300 frames: {mp['single_s']:.2f} s = "
-        f"{mp['single_frames_per_s']:.0f} frames/s (Taichi, 1 thread)",
-    ]
-    if "batched_s" in mp:
-        lines.append(
-            f"    MPM solver, all {mp['batched_trajectories']} discs in one launch, 300 frames: "
-            f"{mp['batched_s']:.1f} s"
-        )
+    lines += ["", *format_rollouts(r)]
     e = res["evaluation"]
     lines += [
         "",
@@ -972,6 +1154,35 @@ def format_report(res: dict) -> str:
     return "\n".join(lines)
 
 
+def format_rollouts(r: dict) -> list[str]:
+    """The lines of (c)."""
+    mp = r["mpm"]
+    lines = [
+        "(c) rollout from t = 1 s: every step the graph and the GNS forward of VDGNS (weights "
+        "after a few steps),",
+        "    then the particles are held still (SteadyModel), so no state diverges and every "
+        f"graph keeps its size (diverged: {r['single_diverged']} single, "
+        f"{r['batched_diverged']} batched)",
+        f"    one trajectory ({r['single_particles']} particles): {r['single_steps']} steps in "
+        f"{r['single_s']:.2f} s = {r['single_steps_per_s']:.1f} steps/s",
+        f"    all {r['batched_trajectories']} test trajectories ({r['batched_particles']} "
+        "particles): "
+        f"{r['batched_steps_per_s']:.2f} steps/s = {r['batched_state_steps_per_s']:.1f} "
+        f"trajectory-steps/s over {r['batched_steps']} steps; 300 steps EXTRAPOLATED: "
+        f"{r['batched_300_steps_s_extrapolated']:.0f} s",
+        f"    MPM solver, same disc, 300 frames: {mp['single_s']:.2f} s = "
+        f"{mp['single_frames_per_s']:.0f} frames/s (Taichi, 1 thread)",
+    ]
+    if "batched_s" in mp:
+        lines.append(
+            f"    MPM solver, all {mp['batched_trajectories']} discs in one launch, 300 frames: "
+            f"{mp['batched_s']:.1f} s"
+        )
+    if "table" in r:
+        lines += ["", *format_rollout_table(r["table"])]
+    return lines
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m benchmarks.learner",
@@ -986,6 +1197,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rollout-steps", type=int, help="steps of the single rollout (default 300)")
     p.add_argument("--batched-steps", type=int, help="steps of the batched rollout (default 10)")
     p.add_argument(
+        "--rollout-sizes",
+        type=int,
+        nargs="+",
+        default=list(ROLLOUT_SIZES),
+        help="trajectories per rollout in the particle-steps table (default 1 8 120)",
+    )
+    p.add_argument(
+        "--rollout-rounds", type=int, help="interleaved rounds of that table (default 3, quick 1)"
+    )
+    p.add_argument(
         "--evaluation", action="store_true", help="also time the full evaluation (d): long"
     )
     p.add_argument(
@@ -998,6 +1219,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="only (b'): the video encoder's first layer and step, dense and sparse (~2 min)",
     )
+    p.add_argument(
+        "--rollouts",
+        action="store_true",
+        help="only (c): rollouts, the particle-steps table and the step's parts (~3 min)",
+    )
     p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
 
@@ -1009,6 +1235,8 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
     args.rounds = args.rounds or (1 if q else 3)
     args.rollout_steps = args.rollout_steps or (30 if q else 300)
     args.batched_steps = args.batched_steps or (2 if q else 10)
+    args.rollout_rounds = args.rollout_rounds or (1 if q else 3)
+    args.rollout_particle_steps = 3e4 if q else 1.5e5  # per round and path of the table
     args.profile_steps = 2 if q else 3
     args.lightning_warmup = 2 if q else 3
     args.lightning_steps = 3 if q else 20
@@ -1019,7 +1247,6 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> dict:
     """Every measurement; returns the results dictionary."""
     from vdgns.data.datamodule import VideoStateDataModule
-    from vdgns.models.simulator import TABLE2, VDGNS
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -1057,12 +1284,7 @@ def run(args: argparse.Namespace) -> dict:
     cpu["re-rendering"] = share.as_dict()
     print("(c) rollouts ...", flush=True)
     with CpuShare() as share:
-        torch.manual_seed(0)
-        model = VDGNS(video_encoder=TABLE2)
-        model.set_stats(dm.stats)
-        opt = make_optimizer(model)
-        for b in [dm.make_batch(r, dm.noise) for r in raws]:
-            compute_step(model, opt, b)  # "briefly trained": the weights after a few steps
+        model = briefly_trained(dm, raws)
         rollout = bench_rollouts(dm, model, args)
     cpu["rollouts"] = share.as_dict()
     print("(d) evaluation ...", flush=True)
@@ -1113,6 +1335,44 @@ def run_video_first_layer(args: argparse.Namespace) -> dict:
     }
 
 
+def briefly_trained(dm, raws: list[dict]):
+    """The VDGNS of (c) and (d): the Table 2 encoder, the weights after a step on each batch
+    (the rollouts' speed depends on the graph sizes, not on the weights)."""
+    from vdgns.models.simulator import TABLE2, VDGNS
+
+    torch.manual_seed(0)
+    model = VDGNS(video_encoder=TABLE2)
+    model.set_stats(dm.stats)
+    opt = make_optimizer(model)
+    for b in [dm.make_batch(r, dm.noise) for r in raws]:
+        compute_step(model, opt, b)
+    return model
+
+
+def run_rollouts(args: argparse.Namespace) -> dict:
+    """Only (c): ``python -m benchmarks.learner --rollouts``."""
+    from vdgns.data.datamodule import VideoStateDataModule
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    machine = machine_info()
+    dm = VideoStateDataModule(root=str(ensure_data(args.root)), batch_size=8)
+    dm.setup("fit")
+    raws, _ = real_batches(dm, args.batches)
+    with CpuShare() as share:
+        res = bench_rollouts(dm, briefly_trained(dm, raws), args)
+    return {
+        "root": str(args.root),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "machine": machine,
+        "loadavg_after": load_average(),
+        "cpu": share.as_dict(),
+        "rollout": res,
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     args = configure(build_parser().parse_args(argv))
     warnings.filterwarnings("ignore")  # Lightning's advice (num_workers, ...) is not a result
@@ -1132,6 +1392,22 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(format_video_first_layer(res["video_first_layer"])))
         path = update_results("vdgns_video_first_layer", res, args.json)
         print(f"\nresults: {path} (key 'vdgns_video_first_layer')")
+        return 0
+    if args.rollouts:
+        try:
+            res = run_rollouts(args)
+        except BenchError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        m = res["machine"]
+        print(
+            f"vdgns benchmark (c) on {res['root']} (torch {res['torch']}, {res['threads']} "
+            f"threads); load average before {m['loadavg']}, after {res['loadavg_after']}; other "
+            f"processes used {res['cpu']['cores_other_processes']:.2f} cores"
+        )
+        print("\n".join(format_rollouts(res["rollout"])))
+        path = update_results("vdgns_rollouts", res, args.json)
+        print(f"\nresults: {path} (key 'vdgns_rollouts')")
         return 0
     try:
         res = run(args)

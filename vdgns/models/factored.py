@@ -210,7 +210,10 @@ def _process_in_runs(
             store = _edge_buffer(n_edges, width, node) if store is None else store
         summed = node.new_zeros(n_nodes, width)
         for n0, n1, e0, e1, matrix in runs:
-            src = encoder.layers[:-1](edge_attr[e0:e1]) if hidden is None else hidden[e0:e1]
+            if hidden is None:  # the edge encoder's hidden layers (a Linear first) on the run
+                src = _hidden_layers(encoder.layers[:-1], edge_attr[e0:e1], None)
+            else:
+                src = hidden[e0:e1]
             h = F.embedding_bag(plan.bags[e0:e1], table, mode="sum")
             h = _hidden_layers(
                 inner, h.addmm_(src, product), None if store is None else store[e0:e1]
@@ -226,7 +229,8 @@ def _hidden_layers(layers: nn.Sequential, h: Tensor, out: Tensor | None) -> Tens
     """``layers(h)`` on one run of edges, the result written into ``out`` when given.
 
     A tanh runs in place (the last one straight into ``out``), which saves a pass over the run
-    and an allocation per run; other layers run as they are.
+    and an allocation per run; other layers run as they are. ``h`` is overwritten when the
+    first layer is a tanh (the callers pass their own scratch, or a Linear comes first).
     """
     modules = list(layers)
     for i, module in enumerate(modules):

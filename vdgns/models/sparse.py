@@ -98,7 +98,10 @@ class EdgePlan:
         cuts = torch.searchsorted(crow, marks, side="left").tolist()
         nodes = sorted({0, self.n_nodes, *cuts})
         starts = crow[nodes].tolist()
-        column = torch.arange(n_edges, device=crow.device)
+        # int32 indices, as MKL takes them (int64 ones are converted at every product)
+        index = torch.int32 if n_edges < 2**31 else torch.long
+        crow = crow.to(index)
+        column = torch.arange(n_edges, dtype=index, device=crow.device)
         ones = torch.ones(n_edges, dtype=self.dtype, device=crow.device)
         out = []
         with warnings.catch_warnings():  # "Sparse CSR tensor support is in beta state"
