@@ -33,7 +33,6 @@ import time
 from dataclasses import asdict, fields
 from pathlib import Path
 
-import h5py
 import mlflow
 import numpy as np
 import torch
@@ -67,9 +66,7 @@ def load_videos(
 
 def test_backgrounds(root: Path) -> list[str]:
     """The background photograph of every test video, in trajectory order."""
-    path = schema.split_path(root, "test")
-    with h5py.File(path, "r") as f:
-        return [str(f[k].attrs["background"]) for k in schema.validate(path).names]
+    return schema.validate(schema.split_path(root, "test")).backgrounds
 
 
 def motion_features(root: Path, split: str, first_frame: int = 100) -> np.ndarray:

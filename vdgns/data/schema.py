@@ -176,6 +176,7 @@ class SplitInfo:
     names: list[str]
     materials: list[str]  # per trajectory
     friction_angles: list[float]
+    backgrounds: list[str]  # per trajectory: the photograph its video was rendered over
     n_frames: int
     n_video_frames: int
     n_particles: list[int]
@@ -217,7 +218,7 @@ def validate(path: str | os.PathLike, min_frames: int = 2) -> SplitInfo:
             )
         if not names:
             raise SchemaError(f"{path} holds no trajectories: {REGENERATE}")
-        materials, angles, n_particles = [], [], []
+        materials, angles, backgrounds, n_particles = [], [], [], []
         n_frames = n_video = None
         for name in names:
             g = f[name]
@@ -252,6 +253,7 @@ def validate(path: str | os.PathLike, min_frames: int = 2) -> SplitInfo:
                 )
             materials.append(material)
             angles.append(float(g.attrs.get("friction_angle", 0.0)))
+            backgrounds.append(str(g.attrs.get("background", "")))
             n_particles.append(pos.shape[1])
             n_frames = pos.shape[0] if n_frames is None else min(n_frames, pos.shape[0])
             n_video = vid.shape[0] if n_video is None else min(n_video, vid.shape[0])
@@ -261,6 +263,7 @@ def validate(path: str | os.PathLike, min_frames: int = 2) -> SplitInfo:
             names=names,
             materials=materials,
             friction_angles=angles,
+            backgrounds=backgrounds,
             n_frames=int(n_frames),
             n_video_frames=int(n_video),
             n_particles=n_particles,
