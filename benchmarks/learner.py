@@ -793,7 +793,7 @@ def rollout_table(dm, model, steady, args) -> dict:
         steps = max(2, int(args.rollout_particle_steps // window.shape[0]))
         steps = min(steps, args.rollout_steps)
         rollout(steady, window, batch, enc, 2)  # warm-up
-        times: dict[str, list[float]] = {"whole": [], "runs": []}
+        times: dict[str, list[float]] = {"whole": [], "runs": [], "no_forward": []}
         parts: dict[str, list[dict]] = {"whole": [], "runs": []}
         for _ in range(args.rollout_rounds):
             for path in ("whole", "runs"):
@@ -802,6 +802,9 @@ def rollout_table(dm, model, steady, args) -> dict:
                 rollout(steady, window, batch, enc, steps)
                 times[path].append((time.perf_counter() - t0) / steps)
                 parts[path].append(_step_parts(model, window, batch, enc))
+            t0 = time.perf_counter()
+            rollout(NoForward(model), window, batch, enc, steps)
+            times["no_forward"].append((time.perf_counter() - t0) / steps)
         ops = {}
         if n == max(args.rollout_sizes):
             for path in ("whole", "runs"):
@@ -834,6 +837,7 @@ def rollout_table(dm, model, steady, args) -> dict:
                 ),
                 "parts_s": part["runs"],
                 "parts_s_whole": part["whole"],
+                "step_s_no_forward": step["no_forward"],
                 "forward_ops_s": ops,
                 "edge_gflop": edge_flops / 1e9,
                 "edge_gflop_architecture": gns_flops(gns, 0, graph_edges) / 1e9,
@@ -854,6 +858,14 @@ def _edges(model, window: torch.Tensor, batch: torch.Tensor) -> int:
     from vdgns.data.features import build_graph
 
     return int(build_graph(window, batch, model.stats).edge_index.shape[1])
+
+
+class NoForward(SteadyModel):
+    """:class:`SteadyModel` without the GNS forward: a rollout of it times the graph build and
+    the rollout's own work (integration, walls, divergence checks, the window)."""
+
+    def predict_acceleration(self, graph, encoding):
+        return -graph.velocity
 
 
 def bench_rollouts(dm, model, args) -> dict:
@@ -1000,15 +1012,24 @@ def format_rollout_table(table: dict) -> list[str]:
         f"    {big['trajectories']} trajectories within {table['target_ratio']:.0f}x of the floor: "
         f"{'met' if big['ratio_to_floor'] <= table['target_ratio'] else 'NOT met'}"
     )
+    lines.append(
+        "    one step's parts, each timed alone: the graph (neighbour search + features), the GNS "
+        "forward, and the rollout's own work"
+    )
+    lines.append(
+        "    (integration, walls, divergence checks, window: a rollout without the forward, "
+        "minus the graph)"
+    )
     for row in table["rows"]:
         for path, key in (("runs", "parts_s"), ("whole", "parts_s_whole")):
             p = row[key]
-            step = row["step_s" if path == "runs" else "step_s_whole"]
-            rest = step - p["graph"] - p["forward"]
+            own = row["step_s_no_forward"] - row["parts_s"]["graph"]
             lines.append(
-                f"    one step of {row['trajectories']} ({path}): neighbours "
-                f"{1e3 * p['neighbours']:.1f} ms, graph in all {1e3 * p['graph']:.1f} ms, GNS "
-                f"forward {1e3 * p['forward']:.1f} ms, rest of the step {1e3 * rest:.1f} ms"
+                f"    {row['trajectories']:>4} ({path:>5}): graph {1e3 * p['graph']:.1f} ms "
+                f"(neighbours {1e3 * p['neighbours']:.1f}), GNS forward {1e3 * p['forward']:.1f} "
+                f"ms, rollout's own {1e3 * own:.1f} ms; sum "
+                f"{1e3 * (p['graph'] + p['forward'] + own):.1f} ms of the measured "
+                f"{1e3 * row['step_s' if path == 'runs' else 'step_s_whole']:.1f}"
             )
         for path, ops in row["forward_ops_s"].items():
             lines.append(
@@ -1222,7 +1243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--rollouts",
         action="store_true",
-        help="only (c): rollouts, the particle-steps table and the step's parts (~3 min)",
+        help="only (c): rollouts, the particle-steps table and the step's parts (1-2 min)",
     )
     p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
