@@ -58,8 +58,8 @@ def reuse_buffers() -> Iterator[None]:
     """Inside, the inference path keeps its ``(E, H)`` edge buffer from one call to the next.
 
     A fresh tensor of a rollout's size (~100 MB) is paid for in page faults at every step
-    (docs/benchmarks.md, "(c) Rollouts"); the rollout loop (:func:`vdgns.models.rollout.rollout`) runs its steps inside this context, and
-    the buffer is freed when it ends.
+    (docs/benchmarks.md, "(c) Rollouts"); the rollout loop (:func:`vdgns.models.rollout.rollout`)
+    runs its steps inside this context, and the buffer is freed when it ends.
     """
     token = _KEPT.set([])
     try:
@@ -204,10 +204,14 @@ def _process_in_runs(
         table = torch.cat([sender, F.linear(node, w[:, 2 * lat :])])
         inner = layer.edge_mlp.layers[1:-1]
         width = last.in_features
-        store = None
-        if k + 1 < len(blocks):
-            store = hidden if hidden is not None and hidden.shape[1] == width else None
-            store = _edge_buffer(n_edges, width, node) if store is None else store
+        if k + 1 == len(blocks):
+            store = None  # the last block's hidden latents are not needed
+        elif hidden is not None and hidden.shape[1] == width:
+            store = hidden  # written over the rows just read
+        elif hidden is None:
+            store = _edge_buffer(n_edges, width, node)
+        else:  # another width: a buffer of its own (the kept one holds ``hidden``)
+            store = node.new_empty(n_edges, width)
         summed = node.new_zeros(n_nodes, width)
         for n0, n1, e0, e1, matrix in runs:
             if hidden is None:  # the edge encoder's hidden layers (a Linear first) on the run
