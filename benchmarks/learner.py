@@ -16,7 +16,9 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     (:mod:`vdgns.models.video_sparse`) on the batches' videos, their density and difference,
     and the VDGNS step with each beside the baseline's (alone: ``--video-first-layer``);
 (c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
-    MPM solver making the same 3 s (300 frames);
+    MPM solver making the same 3 s (300 frames); then particle-steps per second of 1, 8 and 120
+    trajectories batched beside their edge-MLP floor, one step by part and the forward by op,
+    the run path against whole tensors in interleaved rounds (alone: ``--rollouts``);
 (d) the full evaluation of a paper run (``vdgns.evaluation.callbacks.default_callbacks("paper")``): timed
     with ``--evaluation`` (about an hour on 2 cores), otherwise a marked slot saying how; "not
     available yet" where the callbacks do not exist.
