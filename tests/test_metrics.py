@@ -39,6 +39,32 @@ def test_wasserstein_pot_and_assignment_agree_on_random_sets() -> None:
         )
 
 
+def test_wasserstein_auto_takes_the_simplex_above_the_threshold_with_the_same_value() -> None:
+    """Above ASSIGNMENT_MAX_POINTS "auto" solves by POT's simplex: the assignment's value."""
+    rng = np.random.default_rng(2)
+    for n in (M.ASSIGNMENT_MAX_POINTS, M.ASSIGNMENT_MAX_POINTS + 1, 300):
+        x = rng.random((n, 2))
+        y = x + 0.05 * rng.standard_normal((n, 2))  # a prediction near the truth, as in rollouts
+        assert M.wasserstein(x, y) == pytest.approx(M.wasserstein(x, y, "assignment"), rel=1e-12)
+        assert M.wasserstein(x, y) == pytest.approx(M.wasserstein(x, y, "emd"), rel=1e-12)
+
+
+def test_wasserstein_curves_on_threads_equal_the_serial_curves() -> None:
+    rng = np.random.default_rng(3)
+    pairs = []
+    for n in (7, 40, 150, 40, 3):  # sizes on both sides of ASSIGNMENT_MAX_POINTS
+        true = rng.random((6, n, 2))
+        pairs.append((true, true + 0.1 * rng.standard_normal(true.shape)))
+    pairs[1][1][4, 0, 0] = np.nan  # a diverged frame stays inf
+    serial = [M.wasserstein_curve(t, p, "assignment") for t, p in pairs]
+    for workers in (1, 2, 4):
+        curves = M.wasserstein_curves(pairs, workers=workers)
+        assert len(curves) == len(pairs)
+        for got, want in zip(curves, serial):
+            np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.isinf(curves[1][4]) and np.isfinite(curves[1][:4]).all()
+
+
 def test_wasserstein_of_diverged_prediction_is_inf_and_curve_shape() -> None:
     rng = np.random.default_rng(1)
     true = rng.random((5, 10, 2))

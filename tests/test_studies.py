@@ -18,6 +18,7 @@ from vdgns.data.schema import MATERIALS
 from vdgns.evaluation import metrics, studies
 from vdgns.models import semi_implicit_euler
 from vdgns.models.simulator import VDGNS, Baseline
+from vdgns.models.sparse import SPARSE_MIN_EDGES
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +78,80 @@ def test_batched_one_step_equals_the_training_step_of_each_state(name, models, d
             _, mse = model.model_step(dm.make_batch(collate([sample])))
         np.testing.assert_allclose(res.mse[i], float(mse[0]), rtol=1e-4)
     model.train()
+
+
+def _reference_mse(model, dm, ds, states, videos, table, noise, seed, max_nodes):
+    """The state studies' MSE as computed before the kept edge buffer: the same batches, the same
+    seeded draws, a fresh forward per batch."""
+    generator = torch.Generator().manual_seed(seed) if noise is not None else None
+    out, edges = np.empty(len(states)), []
+    model.eval()
+    with torch.no_grad():
+        for index, raw in studies._state_batches(ds, states, videos, max_nodes):
+            batch = dm.make_batch(raw, noise, generator, stats=model.stats)
+            enc = (
+                table[batch.video_trajectory]
+                if table is not None
+                else model.one_hot(batch.material)
+            )
+            err = (model.predict_acceleration(batch.graph, enc) - batch.graph.target).double()
+            per_node = err.pow(2).mean(1)
+            count = torch.bincount(batch.graph.batch, minlength=batch.num_states)
+            total = torch.zeros(batch.num_states, dtype=torch.float64)
+            out[index] = (total.index_add_(0, batch.graph.batch, per_node) / count).numpy()
+            edges.append(batch.graph.edge_index.shape[1])
+    model.train()
+    return out, edges
+
+
+@pytest.mark.parametrize("name", ["vdgns", "baseline"])
+def test_state_studies_equal_the_reference_path(name, models, dm):
+    """One-step, noise and sweep MSEs with one kept edge buffer over batches of different sizes
+    (some on the inference path's runs, some below it) equal the fresh-forward path's."""
+    model, max_nodes = models[name], 200
+    ds = dm.dataset("test", 40)
+    res = studies.one_step(model, dm, state_stride=40, max_nodes=max_nodes)
+    with torch.no_grad():
+        table = studies._video_table(model.eval(), ds)
+    ref, edges = _reference_mse(
+        model, dm, ds, np.arange(len(ds)), res.video_trajectory, table, None, 0, max_nodes
+    )
+    assert len(set(edges)) > 2 and max(edges) >= SPARSE_MIN_EDGES > min(edges)
+    np.testing.assert_allclose(res.mse, ref, rtol=1e-6)
+    # noise: every level from its own seeded stream, as before
+    noisy = studies.noise_robustness(model, dm, levels=(1.0,), state_stride=40, max_nodes=max_nodes)
+    states = np.arange(len(ds))
+    videos = ds.draw_videos(states, np.random.default_rng(0))
+    for level in (0.0, 1.0):
+        noise = dm.noise.scaled(level) if level else None
+        mse, _ = _reference_mse(model, dm, ds, states, videos, table, noise, 0, max_nodes)
+        material = ds.material_index[states // len(ds.frames)]
+        for i, m in enumerate(MATERIALS):
+            assert noisy.mse[m][noisy.levels.index(level)] == pytest.approx(
+                mse[material == i].mean(), rel=1e-6
+            )
+    # the sweep's per-state MSE through the same path
+    sweep = studies.friction_sweep(model, dm, state_stride=30, max_nodes=max_nodes)
+    sweep_ds = dm.dataset("sweep", 30)
+    with torch.no_grad():
+        sweep_table = studies._video_table(model.eval(), sweep_ds)
+    angle = np.round(sweep_ds.friction_angle, 6)
+    rng = np.random.default_rng(0)
+    pick = [studies._others_of_class(angle, k) for k in range(sweep_ds.n_traj)]
+    states = np.arange(len(sweep_ds))
+    videos = np.array([rng.choice(pick[k]) for k in states // len(sweep_ds.frames)])
+    # (the baseline's one-hot of each state's class is the sand one-hot the sweep feeds it)
+    ref, _ = _reference_mse(model, dm, sweep_ds, states, videos, sweep_table, None, 0, max_nodes)
+    np.testing.assert_allclose(sweep.mse, ref, rtol=1e-6)
+
+
+def test_rollout_curves_equal_the_serial_assignment(models, dm):
+    """W1 of every rollout (on threads, by the faster exact solver) equals the serial assignment."""
+    res = studies.rollouts(models["vdgns"], dm, steps=15, keep=8)
+    assert len(res.animations) == res.curves.shape[0]
+    for curve, a in zip(res.curves, res.animations):
+        want = metrics.wasserstein_curve(a["true"], a["pred"], "assignment")
+        np.testing.assert_allclose(curve, want, rtol=1e-10)
 
 
 def test_noise_robustness(models, dm):

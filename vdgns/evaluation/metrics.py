@@ -84,7 +84,14 @@ __all__ = [
     "variance_share",
     "wasserstein",
     "wasserstein_curve",
+    "wasserstein_curves",
 ]
+
+#: Largest equal-size particle sets whose W1 :func:`wasserstein` (``method="auto"``) solves as an
+#: assignment; larger ones go to POT's network simplex. Both are exact (the same value to
+#: rounding); this is where the simplex becomes the faster on rollout predictions
+#: (docs/benchmarks.md, "(d) Full evaluation of a paper run").
+ASSIGNMENT_MAX_POINTS = 128
 
 
 # --------------------------------------------------------------------------- helpers
@@ -483,8 +490,8 @@ def wasserstein(x: np.ndarray, y: np.ndarray, method: str = "auto") -> float:
     Uniform weights (1/N, 1/M), Euclidean ground cost. ``method``: "emd" (POT ``ot.emd2``,
     exact network simplex), "assignment" (``linear_sum_assignment``, needs N == M; the optimal
     plan between uniform equal-size sets is a permutation, so the value is the same) or "auto"
-    (assignment when N == M, else emd). Returns ``inf`` when any coordinate is non-finite
-    (a diverged rollout), never raises for it.
+    (assignment when N == M <= :data:`ASSIGNMENT_MAX_POINTS`, else emd: the faster of the two).
+    Returns ``inf`` when any coordinate is non-finite (a diverged rollout), never raises for it.
     """
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
@@ -496,7 +503,8 @@ def wasserstein(x: np.ndarray, y: np.ndarray, method: str = "auto") -> float:
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         return float("inf")
     cost = cdist(x, y, metric="euclidean")
-    if method == "assignment" or (method == "auto" and len(x) == len(y)):
+    small = len(x) == len(y) and len(x) <= ASSIGNMENT_MAX_POINTS
+    if method == "assignment" or (method == "auto" and small):
         if len(x) != len(y):
             raise ValueError(f"method='assignment' needs equal sizes, got {len(x)} and {len(y)}")
         rows, cols = linear_sum_assignment(cost)
@@ -519,6 +527,22 @@ def wasserstein_curve(true: np.ndarray, pred: np.ndarray, method: str = "auto") 
             f"true and pred must be (T, N, D) with the same T, got {true.shape} and {pred.shape}"
         )
     return np.array([wasserstein(t, p, method) for t, p in zip(true, pred)], dtype=float)
+
+
+def wasserstein_curves(
+    pairs: Sequence[tuple[np.ndarray, np.ndarray]], method: str = "auto", workers: int = 1
+) -> list[np.ndarray]:
+    """:func:`wasserstein_curve` of every ``(true, pred)`` pair, in order, on ``workers`` threads.
+
+    The solvers (scipy's assignment, POT's simplex) release the GIL, so the threads run on as
+    many cores; the values are those of the serial loop.
+    """
+    if workers <= 1 or len(pairs) <= 1:
+        return [wasserstein_curve(t, p, method) for t, p in pairs]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda tp: wasserstein_curve(tp[0], tp[1], method), pairs))
 
 
 def outside_fraction_curve(pred: np.ndarray, bounds: np.ndarray) -> np.ndarray:

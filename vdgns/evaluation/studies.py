@@ -44,6 +44,7 @@ from vdgns.data.dataset import DataError, StateDataset, collate
 from vdgns.data.features import NoiseConfig
 from vdgns.data.schema import MATERIALS
 from vdgns.evaluation import metrics
+from vdgns.models.factored import reuse_buffers
 from vdgns.models.rollout import WALLS, rollout
 
 #: Most particles in one graph (one forward pass); bounds the memory of the edge latents.
@@ -183,14 +184,15 @@ def _state_mse(
     if noise is not None and noise.kind != "none":
         generator = torch.Generator(device=device).manual_seed(seed)
     out = np.empty(len(states))
-    for index, raw in _state_batches(ds, states, videos, max_nodes):
-        batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
-        encoding = (
-            model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
-        )
-        pred = model.predict_acceleration(batch.graph, encoding)
-        err = (pred.double() - batch.graph.target.double()).pow(2).mean(1)  # (N,)
-        out[index] = _per_state_mean(err, batch.graph.batch, batch.num_states).cpu().numpy()
+    with reuse_buffers():  # one edge buffer for every batch: no fresh (E, H) tensor per batch
+        for index, raw in _state_batches(ds, states, videos, max_nodes):
+            batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
+            encoding = (
+                model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
+            )
+            pred = model.predict_acceleration(batch.graph, encoding)
+            err = (pred.double() - batch.graph.target.double()).pow(2).mean(1)  # (N,)
+            out[index] = _per_state_mean(err, batch.graph.batch, batch.num_states).cpu().numpy()
     return out
 
 
@@ -492,12 +494,11 @@ def rollouts(
     pred = pred.cpu().numpy()
     frames = np.unique(np.r_[np.arange(0, steps, max(1, int(frame_stride))), steps - 1])
     bounds = np.cumsum([0, *sizes])
-    curves = np.stack(
-        [
-            metrics.wasserstein_curve(p[c + 1 :][frames], pred[frames, bounds[r] : bounds[r + 1]])
-            for r, p in enumerate(positions)
-        ]
-    )
+    pairs = [
+        (p[c + 1 :][frames], pred[frames, bounds[r] : bounds[r + 1]])
+        for r, p in enumerate(positions)
+    ]
+    curves = np.stack(metrics.wasserstein_curves(pairs, workers=torch.get_num_threads()))
     box = model.stats.bounds.cpu().numpy()
     outside = np.stack(
         [
@@ -758,7 +759,7 @@ def linearity(
         p = torch.as_tensor(e, dtype=torch.float32, device=device).expand(batch.num_states, -1)
         return model.predict_acceleration(batch.graph, p).double().cpu().numpy()
 
-    with evaluating(model):
+    with evaluating(model), reuse_buffers():
         r2 = metrics.linearity_scores(predict, means, n_interp=n_interp, endpoints=endpoints)
     return LinearityResult(
         model=model.model_name,
