@@ -265,6 +265,19 @@ def test_evaluate_errors(store, tmp_path, capsys, monkeypatch):
         )  # fmt: skip
 
 
+def test_callbacks_of_a_round_share_the_video_encodings():
+    import lightning as L
+
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    one, probe = callbacks.OneStepMSE(), callbacks.EncodingProbe()
+    cache = one.encodings(trainer)
+    assert probe.encodings(trainer) is cache
+    probe.on_test_start(trainer, None)  # a new round: the weights may have changed
+    assert one.encodings(trainer) is not cache
+    other = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    assert one.encodings(other) is not one.encodings(trainer)
+
+
 def test_preset_callbacks():
     paper = {type(cb).__name__: cb for cb in callbacks.default_callbacks("paper")}
     tiny = {type(cb).__name__: cb for cb in callbacks.default_callbacks("tiny")}

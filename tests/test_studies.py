@@ -154,6 +154,24 @@ def test_rollout_curves_equal_the_serial_assignment(models, dm):
         np.testing.assert_allclose(curve, want, rtol=1e-10)
 
 
+def test_encoding_cache_encodes_each_split_once_with_the_same_numbers(models, dm):
+    model = models["vdgns"]
+    cache = studies.EncodingCache()
+    table = cache.table(model, dm.dataset("test"))
+    assert cache.table(model, dm.dataset("test", 40)) is table  # the same videos at any stride
+    assert cache.table(model, dm.dataset("test"), frames=20) is not table
+    assert model.training  # left in the mode it was in
+    shared = studies.one_step(model, dm, state_stride=40, encodings=cache)
+    alone = studies.one_step(model, dm, state_stride=40)
+    np.testing.assert_array_equal(shared.encodings, alone.encodings)
+    np.testing.assert_array_equal(shared.mse, alone.mse)
+    latent = studies.latent_space(model, dm, grid_size=30, encodings=cache)
+    np.testing.assert_array_equal(latent.encodings, table.double().numpy())
+    np.testing.assert_array_equal(
+        latent.encodings, studies.encode_videos(model, dm.dataset("test"))
+    )
+
+
 def test_noise_robustness(models, dm):
     model = models["vdgns"]
     res = studies.noise_robustness(model, dm, levels=(1.0, 2.0), state_stride=80)

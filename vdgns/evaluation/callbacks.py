@@ -7,7 +7,8 @@ with ``every_n_epochs=n``, also after every n-th validation during fit. Results 
 trainer's :class:`~lightning.pytorch.loggers.MLFlowLogger` run through its ``MlflowClient``;
 without one they are computed and kept on the callback (``.result``) but not logged. A result
 that fails is reported as a warning and ``evaluation/errors/<key>.txt``, so a long training
-still ends with its model logged.
+still ends with its model logged. The callbacks of one round share the encodings of each
+split's videos (:class:`vdgns.evaluation.studies.EncodingCache`): every video is encoded once.
 
 Metrics (``step`` is the trainer's global step unless said otherwise):
 
@@ -106,6 +107,7 @@ import math
 import tempfile
 import time
 import traceback
+import weakref
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -237,6 +239,9 @@ class EvaluationCallback(Callback):
 
     key: ClassVar[str] = ""
     video_only: ClassVar[bool] = False  # applies only to a model that takes_video (VDGNS)
+    #: per trainer, the videos encoded in this evaluation round (:class:`studies.EncodingCache`),
+    #: shared by its callbacks; dropped when a validation or test round starts
+    _rounds: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
 
     def __init__(self, every_n_epochs: int | None = None) -> None:
         if every_n_epochs is not None and every_n_epochs < 1:
@@ -259,9 +264,20 @@ class EvaluationCallback(Callback):
 
     def on_validation_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.fresh = False
+        self._rounds.pop(trainer, None)
 
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.fresh = False
+        self._rounds.pop(trainer, None)
+
+    def encodings(self, trainer: Trainer) -> studies.EncodingCache:
+        """The round's encodings of whole splits' videos, shared by the trainer's callbacks (a
+        new cache once the global step moves: the weights changed)."""
+        step, cache = self._rounds.get(trainer, (None, None))
+        if cache is None or step != trainer.global_step:
+            cache = studies.EncodingCache()
+            self._rounds[trainer] = (trainer.global_step, cache)
+        return cache
 
     def on_validation_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if self.due(trainer):
@@ -349,6 +365,7 @@ class _StateSampled(EvaluationCallback):
             state_stride=self.state_stride,
             seed=self.seed,
             max_nodes=self.max_nodes,
+            encodings=self.encodings(trainer),
         )
 
 
@@ -564,6 +581,7 @@ class NoiseRobustness(EvaluationCallback):
             state_stride=self.state_stride,
             seed=self.seed,
             max_nodes=self.max_nodes,
+            encodings=self.encodings(trainer),
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:
@@ -620,6 +638,7 @@ class LatentSpace(EvaluationCallback):
             split=self.split,
             quantile=self.quantile,
             grid_size=self.grid_size,
+            encodings=self.encodings(trainer),
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:
@@ -725,7 +744,9 @@ class EncodingProbe(EvaluationCallback):
         self.k, self.C = int(k), float(C)
 
     def compute(self, trainer, pl_module) -> studies.EncodingProbeResult:
-        return studies.encoding_probe(pl_module, trainer.datamodule, k=self.k, C=self.C)
+        return studies.encoding_probe(
+            pl_module, trainer.datamodule, k=self.k, C=self.C, encodings=self.encodings(trainer)
+        )
 
     def write(self, sink, result, trainer, pl_module) -> None:
         p = result.probe
@@ -799,6 +820,7 @@ class Linearity(EvaluationCallback):
             n_states=self.n_states,
             seed=self.seed,
             endpoints=self.endpoints,
+            encodings=self.encodings(trainer),
         )
 
     def write(self, sink, result, trainer, pl_module) -> None:

@@ -21,7 +21,8 @@ class, drawn with a fixed seed (the data module's ``pairing`` decides for :func:
 in the friction sweep a class is a friction angle, so the video is of another trajectory with
 the same angle, or the state's own one when the angle has a single trajectory. Each video is
 encoded once and its encoding reused by every state it is paired with (identical to encoding
-it per state). The baseline has no video: its P is the one-hot class of the state (sand for
+it per state); an :class:`EncodingCache` passed as ``encodings`` to several studies of one
+evaluation (the callbacks do) encodes each split's videos once for all of them. The baseline has no video: its P is the one-hot class of the state (sand for
 the whole sweep); the latent-space studies do not apply to it.
 
 MSEs are in raw units (box units per frame^2), the plain mean over the particles and the two
@@ -55,6 +56,7 @@ NOISE_LEVELS: tuple[float, ...] = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0)
 VIDEO_LENGTHS: tuple[int, ...] = (5, 10, 20, 40, 80)
 
 __all__ = [
+    "EncodingCache",
     "EncodingProbeResult",
     "FrictionResult",
     "LatentResult",
@@ -117,15 +119,40 @@ def _encode(model, videos: np.ndarray) -> Tensor:
     return torch.cat(out)
 
 
-def encode_videos(model, ds: StateDataset, frames: int | None = None) -> np.ndarray:
+class EncodingCache:
+    """Encodings of whole splits' videos, each split encoded once per model and frame count and
+    the same tensor handed to every study that asks again (identical numbers).
+
+    Valid only while the model's weights stay as they are: :mod:`vdgns.evaluation.callbacks`
+    keeps one per evaluation round.
+    """
+
+    def __init__(self) -> None:
+        self._tables: dict[tuple, Tensor] = {}
+
+    def table(self, model, ds: StateDataset, frames: int | None = None) -> Tensor:
+        """(K, P) encodings of the videos of every trajectory of ``ds`` on the model's device;
+        ``frames=None``: the data module's ``video_frames``."""
+        n = ds.video_frames if frames is None else int(frames)
+        key = (id(model), str(ds.path), n)
+        if key not in self._tables:
+            with evaluating(model):
+                self._tables[key] = _encode(model, read_videos(ds, range(ds.n_traj), n))
+        return self._tables[key]
+
+
+def encode_videos(
+    model, ds: StateDataset, frames: int | None = None, encodings: EncodingCache | None = None
+) -> np.ndarray:
     """(K, P) physical encodings of the videos of every trajectory of ``ds`` (VDGNS).
 
     ``frames``: the first ``frames`` frames of each video; ``None`` the data module's
-    ``video_frames`` (what the model was trained on).
+    ``video_frames`` (what the model was trained on). ``encodings``: taken from (and kept in)
+    that cache.
     """
     _require_video(model, "encode_videos")
-    with evaluating(model):
-        return _encode(model, read_videos(ds, range(ds.n_traj), frames)).cpu().double().numpy()
+    cache = EncodingCache() if encodings is None else encodings
+    return cache.table(model, ds, frames).cpu().double().numpy()
 
 
 def _state_batches(
@@ -196,11 +223,11 @@ def _state_mse(
     return out
 
 
-def _video_table(model, ds: StateDataset) -> Tensor | None:
+def _video_table(model, ds: StateDataset, encodings: EncodingCache | None = None) -> Tensor | None:
     """(K, P) encodings of every trajectory's video on the device (VDGNS), else None."""
     if not model.takes_video:
         return None
-    return _encode(model, read_videos(ds, range(ds.n_traj), None))
+    return (EncodingCache() if encodings is None else encodings).table(model, ds)
 
 
 def _others_of_class(classes: np.ndarray, k: int) -> np.ndarray:
@@ -272,6 +299,7 @@ def one_step(
     noise: NoiseConfig | None = None,
     seed: int = 0,
     max_nodes: int = MAX_NODES,
+    encodings: EncodingCache | None = None,
 ) -> OneStepResult:
     """One-step MSE of every ``state_stride``-th state of ``split`` (Table 1).
 
@@ -281,7 +309,7 @@ def one_step(
     """
     ds = dm.dataset(split, state_stride)
     with evaluating(model):
-        table = _video_table(model, ds)
+        table = _video_table(model, ds, encodings)
         states, videos, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
     traj = states // len(ds.frames)
     return OneStepResult(
@@ -333,6 +361,7 @@ def noise_robustness(
     state_stride: int = 10,
     seed: int = 0,
     max_nodes: int = MAX_NODES,
+    encodings: EncodingCache | None = None,
 ) -> NoiseResult:
     """One-step MSE with the training noise ``dm.noise.scaled(level)`` at every level.
 
@@ -346,7 +375,7 @@ def noise_robustness(
     by_level: dict[float, dict[str, float]] = {}
     sums: dict[float, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     with evaluating(model):
-        table = _video_table(model, ds)
+        table = _video_table(model, ds, encodings)
         for level in levels:
             noise = dm.noise.scaled(level) if level > 0 else None
             states, _, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
@@ -577,11 +606,12 @@ def latent_space(
     split: str = "test",
     quantile: float = 0.85,
     grid_size: int = 100,
+    encodings: EncodingCache | None = None,
 ) -> LatentResult:
     """Encodings of all ``split`` videos -> PCA to 2-D -> KDE per material (VDGNS only)."""
     _require_video(model, "the latent space")
     ds = dm.dataset(split)
-    enc = encode_videos(model, ds)
+    enc = encode_videos(model, ds, encodings=encodings)
     points, pca = metrics.pca_2d(enc)
     grid = metrics.kde_grid(points, n=grid_size)
     names = np.array([MATERIALS[i] for i in ds.material_index])
@@ -671,6 +701,7 @@ def encoding_probe(
     C: float = 1.0,
     fit_split: str = "train",
     eval_split: str = "test",
+    encodings: EncodingCache | None = None,
 ) -> EncodingProbeResult:
     """Encode the ``fit_split`` and ``eval_split`` videos, fit a linear probe and a k-NN on the
     first and score both on the second (:func:`vdgns.evaluation.metrics.encoding_probe`; VDGNS only).
@@ -681,7 +712,8 @@ def encoding_probe(
     motion, has most of its variance between backgrounds)."""
     _require_video(model, "the encoding probe")
     fit_ds, eval_ds = dm.dataset(fit_split), dm.dataset(eval_split)
-    fit_enc, eval_enc = encode_videos(model, fit_ds), encode_videos(model, eval_ds)
+    fit_enc = encode_videos(model, fit_ds, encodings=encodings)
+    eval_enc = encode_videos(model, eval_ds, encodings=encodings)
     probe = metrics.encoding_probe(
         fit_enc, fit_ds.material_index, eval_enc, eval_ds.material_index, k=k, C=C
     )
@@ -736,6 +768,7 @@ def linearity(
     seed: int = 0,
     endpoints: bool = False,
     split: str = "test",
+    encodings: EncodingCache | None = None,
 ) -> LinearityResult:
     """:func:`vdgns.evaluation.metrics.linearity_r2` on ``n_states`` fixed random states of ``split``.
 
@@ -745,7 +778,7 @@ def linearity(
     """
     _require_video(model, "the linearity study")
     ds = dm.dataset(split)
-    enc = encode_videos(model, ds)
+    enc = encode_videos(model, ds, encodings=encodings)
     materials = _materials_present(ds.material_index)
     means = np.stack([enc[ds.material_index == MATERIALS.index(m)].mean(0) for m in materials])
     rng = np.random.default_rng(seed)
@@ -818,6 +851,7 @@ def friction_sweep(
     split: str = "sweep",
     reference_split: str = "test",
     max_nodes: int = MAX_NODES,
+    encodings: EncodingCache | None = None,
 ) -> FrictionResult:
     """One-step MSE per friction angle on the ``sweep`` split (sand, 0 -> 45 degrees).
 
@@ -834,7 +868,7 @@ def friction_sweep(
     pick = [_others_of_class(angle, k) for k in range(ds.n_traj)]
     videos = np.array([rng.choice(pick[k]) for k in traj])
     with evaluating(model):
-        table = _video_table(model, ds)
+        table = _video_table(model, ds, encodings)
         mse = _state_mse(model, dm, ds, states, videos, table, None, seed, max_nodes)
     angles, mean, std = metrics.friction_sweep_mse(mse, angle[traj])
     count = np.array([(angle[traj] == a).sum() for a in angles])
@@ -857,7 +891,7 @@ def friction_sweep(
     )
     if table is not None:
         ref = dm.dataset(reference_split)
-        ref_enc = encode_videos(model, ref)
+        ref_enc = encode_videos(model, ref, encodings=encodings)
         result.encodings = table.cpu().double().numpy()
         result.video_angle = angle
         result.reference_points, pca = metrics.pca_2d(ref_enc)
