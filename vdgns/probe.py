@@ -37,6 +37,7 @@ import mlflow
 import numpy as np
 import torch
 import torch.nn.functional as F
+from mlflow.entities import Metric, Param
 from sklearn.metrics import confusion_matrix
 
 from vdgns import tracking
@@ -245,32 +246,42 @@ def main(argv: list[str] | None = None) -> dict:
 
     uri = tracking.resolve_tracking_uri(a.tracking_uri)
     tracking.prepare_store(uri)
-    mlflow.set_tracking_uri(uri)
-    mlflow.set_experiment(a.experiment)
     from vdgns.tracking.version import code_version
 
+    # the client, not MLflow's fluent API: no process-wide active run or experiment is left
+    # behind for a later command in the same process (a notebook, a test)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(a.experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(a.experiment)
     name = a.run_name or f"probe-{meta.get('name', root.name)}-s{a.seed}"
     history = []
-    with mlflow.start_run(run_name=name) as run:
-        mlflow.set_tags(
-            {
-                "kind": "probe",
-                "model": "probe",
-                "dataset": str(root),
-                "dataset_hash": verification.dataset_hash,
-                "dataset_verified": str(verification.verified).lower(),
-                "code_version": code_version(),
-                "seed": str(a.seed),
-            }
+    tags = {
+        "kind": "probe",
+        "model": "probe",
+        "dataset": str(root),
+        "dataset_hash": verification.dataset_hash,
+        "dataset_verified": str(verification.verified).lower(),
+        "code_version": code_version(),
+        "seed": str(a.seed),
+    }
+    run = client.create_run(exp_id, tags=tags, run_name=name)
+    run_id = run.info.run_id
+
+    def log_metrics(values: dict, step: int = 0) -> None:
+        now = int(time.time() * 1000)
+        client.log_batch(
+            run_id, metrics=[Metric(k, float(v), now, step) for k, v in values.items()]
         )
+
+    status = "FAILED"
+    try:
         params = {k: v for k, v in vars(a).items() if not k.startswith(("ve_", "ap_"))}
-        mlflow.log_params(
-            {
-                **params,
-                **{f"video_encoder.{k}": v for k, v in asdict(ve).items()},
-                **{f"data.appearance.{k}": v for k, v in asdict(ap).items()},
-            }
-        )
+        params = {
+            **params,
+            **{f"video_encoder.{k}": v for k, v in asdict(ve).items()},
+            **{f"data.appearance.{k}": v for k, v in asdict(ap).items()},
+        }
+        client.log_batch(run_id, params=[Param(k, str(v)) for k, v in params.items()])
         t0 = time.perf_counter()
         for step in range(a.steps + 1):
             if step % a.eval_every == 0 or step == a.steps:
@@ -292,7 +303,7 @@ def main(argv: list[str] | None = None) -> dict:
                     )
                 history.append(row)
                 logged = {f"probe/{k}": v for k, v in row.items() if k != "step"}
-                mlflow.log_metrics(logged, step=step)
+                log_metrics(logged, step=step)
                 print(
                     f"step {step:>6}  accuracy train {tr['accuracy']:.2f} test {te['accuracy']:.2f}"
                     f"  silhouette train {tr['silhouette']:+.2f} test {te['silhouette']:+.2f}"
@@ -318,9 +329,9 @@ def main(argv: list[str] | None = None) -> dict:
         table, cm = confusion_markdown(test_y, te["pred"])
         chance = float(np.bincount(test_y).max() / len(test_y))
         motion = motion_reference(root, train_y, test_y, int(meta.get("first_frame", 100)))
-        mlflow.log_metric("probe/motion_reference_accuracy", motion)
+        log_metrics({"probe/motion_reference_accuracy": motion})
         result = {
-            "run_id": run.info.run_id,
+            "run_id": run_id,
             "chance": chance,
             "motion_reference_accuracy": motion,
             "history": history,
@@ -335,12 +346,15 @@ def main(argv: list[str] | None = None) -> dict:
                 f" true trajectories: {motion:.3f})\n\n{table}"
             )
             (Path(tmp) / "probe.json").write_text(json.dumps(result, indent=1))
-            mlflow.log_artifacts(tmp, "probe")
+            client.log_artifacts(run_id, tmp, "probe")
+        status = "FINISHED"
+    finally:
+        client.set_terminated(run_id, status)
     print(
         f"\ntest videos, step {a.steps} (chance {chance:.2f}; from the true motion: {motion:.2f}):"
     )
     print(table)
-    print(f"run {run.info.run_id} in {uri}; open it with: {tracking.ui_command(uri)}")
+    print(f"run {run_id} in {uri}; open it with: {tracking.ui_command(uri)}")
     return result
 
 
