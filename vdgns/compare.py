@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from vdgns import tracking
+from vdgns.config import add_tracking_argument
 from vdgns.tracking import TrackingError
 
 ONE_STEP = "evaluation/one_step.json"
@@ -411,13 +412,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vdgns", metavar="RUN_ID", help="VDGNS run (default: latest FINISHED)")
     p.add_argument("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
     p.add_argument("--experiment", default="vdgns", help="MLflow experiment (default: vdgns)")
-    p.add_argument(
-        "--mlflow.tracking_uri",
-        "--tracking-uri",
-        dest="tracking_uri",
-        default=None,
-        help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
-    )
+    add_tracking_argument(p)
     return p
 
 

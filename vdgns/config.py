@@ -29,6 +29,19 @@ def boolean(text: str) -> bool:
     return text.lower() in ("true", "1")
 
 
+def add_tracking_argument(parser) -> None:
+    """``--mlflow.tracking_uri`` (``--tracking-uri``): the MLflow store a command reads or logs to."""
+    from vdgns.tracking import DEFAULT_TRACKING_URI
+
+    parser.add_argument(
+        "--mlflow.tracking_uri",
+        "--tracking-uri",
+        dest="tracking_uri",
+        default=None,
+        help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {DEFAULT_TRACKING_URI})",
+    )
+
+
 def add_data_arguments(parser, verify: bool = True) -> None:
     """``--data.root`` (``--data-root``; default: the run's) and, with ``verify``,
     ``--data.verify``: the options of a command that reads a trained run's data set."""

@@ -21,7 +21,7 @@ import os
 import sys
 
 from vdgns import tracking
-from vdgns.config import PRESETS, add_data_arguments
+from vdgns.config import PRESETS, add_data_arguments, add_tracking_argument
 from vdgns.errors import UsageError
 
 #: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
@@ -40,13 +40,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "log the results into the same MLflow run.",
     )
     p.add_argument("--run-id", required=True, help="the MLflow run to evaluate and log into")
-    p.add_argument(
-        "--mlflow.tracking_uri",
-        "--tracking-uri",
-        dest="tracking_uri",
-        default=None,
-        help=f"MLflow store (default $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
-    )
+    add_tracking_argument(p)
     p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
     add_data_arguments(p)
     p.add_argument(

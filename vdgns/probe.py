@@ -41,7 +41,7 @@ from mlflow.entities import Metric, Param
 from sklearn.metrics import confusion_matrix
 
 from vdgns import tracking
-from vdgns.config import boolean
+from vdgns.config import add_tracking_argument, boolean
 from vdgns.data import schema
 from vdgns.data.appearance import KINDS, AppearanceConfig
 from vdgns.data.dataset import DataError, StateDataset, resolve_root
@@ -154,13 +154,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--video-frames", type=int, default=None, help="first frames of each video")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--experiment", default="vdgns-probe", help="MLflow experiment")
-    p.add_argument(
-        "--mlflow.tracking_uri",
-        "--tracking-uri",
-        dest="tracking_uri",
-        default=None,
-        help="MLflow store (default: sqlite:///mlflow.db)",
-    )
+    add_tracking_argument(p)
     p.add_argument("--run-name", default=None)
     for f in fields(VideoEncoderConfig):
         layers = f.name in ("frame_layers", "conv_channels")

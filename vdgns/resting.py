@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vdgns.config import add_data_arguments
+from vdgns.config import add_data_arguments, add_tracking_argument
 
 #: A state is at rest when no particle moves more than this (box units per frame) at ``start``.
 REST_SPEED = 1e-4
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
     p.add_argument("--steps", type=int, default=300, help="predicted frames (default 300)")
     add_data_arguments(p, verify=False)
     p.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
-    p.add_argument("--mlflow.tracking_uri", "--tracking-uri", dest="tracking_uri", default=None)
+    add_tracking_argument(p)
     args = p.parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.tracking_uri)

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from vdgns import tracking
-from vdgns.config import add_data_arguments
+from vdgns.config import add_data_arguments, add_tracking_argument
 from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
 
@@ -617,13 +617,7 @@ def _parser() -> argparse.ArgumentParser:
     add_data_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
-    p.add_argument(
-        "--mlflow.tracking_uri",
-        "--tracking-uri",
-        dest="tracking_uri",
-        default=None,
-        help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {tracking.DEFAULT_TRACKING_URI})",
-    )
+    add_tracking_argument(p)
     return p
 
 
