@@ -1396,42 +1396,40 @@ def run_rollouts(args: argparse.Namespace) -> dict:
     }
 
 
+def _one_section(args, runner, label: str, name: str, lines, field: str) -> int:
+    """Run one section alone (``--video-first-layer``, ``--rollouts``), print and record it."""
+    try:
+        res = runner(args)
+    except BenchError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    m = res["machine"]
+    print(
+        f"vdgns benchmark ({label}) on {res['root']} (torch {res['torch']}, {res['threads']} "
+        f"threads); load average before {m['loadavg']}, after {res['loadavg_after']}; other "
+        f"processes used {res['cpu']['cores_other_processes']:.2f} cores"
+    )
+    print("\n".join(lines(res[field])))
+    path = update_results(f"vdgns_{name}", res, args.json)
+    print(f"\nresults: {path} (key 'vdgns_{name}')")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = configure(build_parser().parse_args(argv))
     warnings.filterwarnings("ignore")  # Lightning's advice (num_workers, ...) is not a result
     logging.getLogger("lightning.pytorch").setLevel(logging.ERROR)
     if args.video_first_layer:
-        try:
-            res = run_video_first_layer(args)
-        except BenchError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        m = res["machine"]
-        print(
-            f"vdgns benchmark (b') on {res['root']} (torch {res['torch']}, {res['threads']} "
-            f"threads); load average before {m['loadavg']}, after {res['loadavg_after']}; other "
-            f"processes used {res['cpu']['cores_other_processes']:.2f} cores"
+        return _one_section(
+            args,
+            run_video_first_layer,
+            "b'",
+            "video_first_layer",
+            format_video_first_layer,
+            "video_first_layer",
         )
-        print("\n".join(format_video_first_layer(res["video_first_layer"])))
-        path = update_results("vdgns_video_first_layer", res, args.json)
-        print(f"\nresults: {path} (key 'vdgns_video_first_layer')")
-        return 0
     if args.rollouts:
-        try:
-            res = run_rollouts(args)
-        except BenchError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        m = res["machine"]
-        print(
-            f"vdgns benchmark (c) on {res['root']} (torch {res['torch']}, {res['threads']} "
-            f"threads); load average before {m['loadavg']}, after {res['loadavg_after']}; other "
-            f"processes used {res['cpu']['cores_other_processes']:.2f} cores"
-        )
-        print("\n".join(format_rollouts(res["rollout"])))
-        path = update_results("vdgns_rollouts", res, args.json)
-        print(f"\nresults: {path} (key 'vdgns_rollouts')")
-        return 0
+        return _one_section(args, run_rollouts, "c", "rollouts", format_rollouts, "rollout")
     try:
         res = run(args)
     except BenchError as e:

@@ -195,7 +195,8 @@ class VideoStateDataModule(L.LightningDataModule):
         (z-scored with this data set's statistics), and the number of training states.
 
         ``split_frame``: the same, (2, materials), for the states from that frame on (row 0) and
-        before it (row 1), e.g. ``first_frame``: after the first second and within it."""
+        before it (row 1); ``first_frame + history`` splits the states whose window reaches into
+        the first second from those after it."""
         ds = self.dataset("train")
         by_frame = ds.target_moments_by_frame
         n_traj = np.bincount(ds.material_index, minlength=len(schema.MATERIALS))

@@ -115,7 +115,8 @@ class StateDataset(Dataset):
         motion at all: :func:`vdgns.data.schema.check_positions`) would poison training silently:
         refuse them, naming the trajectory. Reading them also checks their Fletcher-32 sums,
         and gives the re-rendering its blob masks (made here once, shared by forked workers),
-        and the moments of the target accelerations per material and frame (:attr:`target_moments_by_frame`)."""
+        and the moments of the target accelerations per material and frame
+        (:attr:`target_moments_by_frame`)."""
         #: per material and state frame (``self.frames``): number of target values (particles),
         #: their sum and sum of squares per coordinate (float64), over this split's trajectories
         self.target_moments_by_frame = np.zeros((len(schema.MATERIALS), len(self.frames), 5))

@@ -114,10 +114,11 @@ class Simulator(L.LightningModule):
             rest); 1: each material's error relative to its own scale counts the same. The
             weights are computed from the training set at the first fit and saved with the model.
         phase_balance: with ``material_balance``, one weight per material and phase: the
-            training states whose window reaches before ``data.first_frame`` (the first second: the fall and the
-            impacts, in training with ``data.train_first_frame 0``) and those after it. Without it a
-            material's weight is set by its impacts, and its states at rest (sand, snow) count
-            for little: their error, the bias that makes a pile drift, is left unfitted.
+            training states whose window reaches before ``data.first_frame`` (the first second:
+            the fall and the impacts, in training with ``data.train_first_frame 0``) and those
+            after it. Without it a material's weight is set by its impacts, and its states at
+            rest (sand, snow) count for little: their error, the bias that makes a pile drift,
+            is left unfitted.
     """
 
     model_name = "simulator"
