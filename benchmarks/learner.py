@@ -1334,8 +1334,8 @@ def run(args: argparse.Namespace) -> dict:
     }
 
 
-def run_video_first_layer(args: argparse.Namespace) -> dict:
-    """Only (b'), on the real batches: ``python -m benchmarks.learner --video-first-layer``."""
+def _run_alone(args: argparse.Namespace, field: str, bench) -> dict:
+    """One section on the real batches, ``bench(dm, raws)``, with the machine's facts."""
     from vdgns.data.datamodule import VideoStateDataModule
 
     if args.threads:
@@ -1345,7 +1345,7 @@ def run_video_first_layer(args: argparse.Namespace) -> dict:
     dm.setup("fit")
     raws, _ = real_batches(dm, args.batches)
     with CpuShare() as share:
-        res = bench_video_first_layer(dm, raws, args.rounds)
+        res = bench(dm, raws)
     return {
         "root": str(args.root),
         "torch": torch.__version__,
@@ -1353,9 +1353,16 @@ def run_video_first_layer(args: argparse.Namespace) -> dict:
         "machine": machine,
         "loadavg_after": load_average(),
         "cpu": share.as_dict(),
-        "video_first_layer": res,
+        field: res,
         "time": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
+
+
+def run_video_first_layer(args: argparse.Namespace) -> dict:
+    """Only (b'), on the real batches: ``python -m benchmarks.learner --video-first-layer``."""
+    return _run_alone(
+        args, "video_first_layer", lambda dm, raws: bench_video_first_layer(dm, raws, args.rounds)
+    )
 
 
 def briefly_trained(dm, raws: list[dict]):
@@ -1374,26 +1381,9 @@ def briefly_trained(dm, raws: list[dict]):
 
 def run_rollouts(args: argparse.Namespace) -> dict:
     """Only (c): ``python -m benchmarks.learner --rollouts``."""
-    from vdgns.data.datamodule import VideoStateDataModule
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    machine = machine_info()
-    dm = VideoStateDataModule(root=str(ensure_data(args.root)), batch_size=8)
-    dm.setup("fit")
-    raws, _ = real_batches(dm, args.batches)
-    with CpuShare() as share:
-        res = bench_rollouts(dm, briefly_trained(dm, raws), args)
-    return {
-        "root": str(args.root),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "machine": machine,
-        "loadavg_after": load_average(),
-        "cpu": share.as_dict(),
-        "rollout": res,
-        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-    }
+    return _run_alone(
+        args, "rollout", lambda dm, raws: bench_rollouts(dm, briefly_trained(dm, raws), args)
+    )
 
 
 def _one_section(args, runner, label: str, name: str, lines, field: str) -> int:
