@@ -22,8 +22,9 @@ in the friction sweep a class is a friction angle, so the video is of another tr
 the same angle, or the state's own one when the angle has a single trajectory. Each video is
 encoded once and its encoding reused by every state it is paired with (identical to encoding
 it per state); an :class:`EncodingCache` passed as ``encodings`` to several studies of one
-evaluation (the callbacks do) encodes each split's videos once for all of them. The baseline has no video: its P is the one-hot class of the state (sand for
-the whole sweep); the latent-space studies do not apply to it.
+evaluation (the callbacks do) encodes each split's videos once for all of them. The baseline
+has no video: its P is the one-hot class of the state (sand for the whole sweep); the
+latent-space studies do not apply to it.
 
 MSEs are in raw units (box units per frame^2), the plain mean over the particles and the two
 dimensions of a state, i.e. without the authors' 4x error.
