@@ -5,8 +5,10 @@ against the numpy ones the statistics are computed with."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
+from vdgns.data import schema
 from vdgns.data.dataset import collate
 from vdgns.data.features import NoiseConfig, build_graph
 from vdgns.data.statistics import edge_attributes_np
@@ -92,6 +94,39 @@ def test_gaussian_noise_with_corrected_target(dm):
         else:
             assert torch.equal(g.target, raw["target"])
     assert NoiseConfig(correct_target=True).scaled(0.5).correct_target
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "random_walk"])
+def test_velocity_noise_scaled_per_material(dm, kind):
+    """``velocity_scale``: the velocity noise of a material's particles is multiplied by its factor
+    (0: none), the other materials' noise is the same draw as without it; bad keys are refused."""
+    ds = dm.dataset("train")
+    first = [int(np.flatnonzero(ds.material_index == k)[0]) for k in range(len(schema.MATERIALS))]
+    raw = collate([ds[k * len(ds.frames) * ds.n_traj] for k in first])  # one state per material
+    w, b, material = raw["window"], raw["batch"], raw["material"]
+    clean = build_graph(w, b, dm.stats, raw["target"])
+
+    def velocity_noise(scale):
+        noise = NoiseConfig(kind=kind, edge_std=0.0, velocity_scale=scale)
+        g = build_graph(
+            w, b, dm.stats, raw["target"], noise, torch.Generator().manual_seed(0), material
+        )
+        return g.x[:, : 2 * ds.history] - clean.x[:, : 2 * ds.history]
+
+    full, scaled = velocity_noise(None), velocity_noise({"sand": 0.0, "snow": 0.5})
+    particle_material = material[b]
+    for k, name in enumerate(schema.MATERIALS):
+        sel = particle_material == k
+        assert sel.any() and full[sel].abs().max() > 0
+        factor = {"sand": 0.0, "snow": 0.5}.get(name, 1.0)
+        # random walk: the noise enters through positions ~0.5, float32 rounding ~1e-4 of the noise
+        tol = 1e-3 * float(full.abs().max())
+        torch.testing.assert_close(scaled[sel], factor * full[sel], atol=tol, rtol=0)
+    assert NoiseConfig(velocity_scale={"snow": 0.5}).scaled(0.1).velocity_scale == {"snow": 0.5}
+    with pytest.raises(ValueError, match="velocity_scale.*materials"):
+        NoiseConfig(velocity_scale={"gravel": 0.5})
+    with pytest.raises(ValueError, match="velocity_scale"):
+        NoiseConfig(velocity_scale={"sand": -1.0})
 
 
 def test_normalisation(dm):

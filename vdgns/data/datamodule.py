@@ -246,6 +246,7 @@ class VideoStateDataModule(L.LightningDataModule):
             target=raw["target"],
             noise=noise,
             generator=generator,
+            material=raw["material"],
         )
         return Batch(
             graph=graph,

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from vdgns.data.neighbors import radius_graph
+from vdgns.data.schema import MATERIALS
 
 
 @dataclass
@@ -81,6 +82,10 @@ class NoiseConfig:
     velocity, a_t - n_t, so that the predicted step restores the true velocity x_{t+1} - x_t
     (the random walk's correction applied to the paper's noise); off, as the paper: clean targets,
     which teach the model to ignore velocities smaller than the noise.
+
+    ``velocity_scale``: per material, a factor on the velocity noise (``velocity_std`` and
+    ``random_walk_std``) of that material's particles, e.g. ``{sand: 0.1, snow: 0.1}``; materials
+    not named keep the factor 1 (None: every material the same noise, the paper).
     """
 
     kind: str = "gaussian"  # "gaussian" | "random_walk" | "none"
@@ -89,12 +94,26 @@ class NoiseConfig:
     wall_std: float = 0.0
     random_walk_std: float = 6.7e-4
     correct_target: bool = False
+    velocity_scale: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("gaussian", "random_walk", "none"):
             raise ValueError(
                 f"noise.kind={self.kind!r}: choose 'gaussian', 'random_walk' or 'none'"
             )
+        for name, factor in (self.velocity_scale or {}).items():
+            if name not in MATERIALS or not factor >= 0:
+                raise ValueError(
+                    f"noise.velocity_scale={self.velocity_scale!r}: keys must be materials "
+                    f"{MATERIALS} and factors >= 0, e.g. {{sand: 0.1}}"
+                )
+
+    def velocity_factor(self, material: Tensor | None) -> Tensor | float:
+        """The velocity-noise factor of each state of class index ``material`` (S,), or 1."""
+        if not self.velocity_scale or material is None:
+            return 1.0
+        table = [float(self.velocity_scale.get(name, 1.0)) for name in MATERIALS]
+        return torch.tensor(table, device=material.device)[material]
 
     def scaled(self, fraction: float) -> NoiseConfig:
         """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
@@ -105,6 +124,7 @@ class NoiseConfig:
             self.wall_std * fraction,
             self.random_walk_std * fraction,
             self.correct_target,
+            self.velocity_scale,
         )
 
 
@@ -146,14 +166,17 @@ def edge_attributes(pos: Tensor, edge_index: Tensor) -> Tensor:
     return torch.cat([d.norm(dim=1, keepdim=True), d], dim=1)
 
 
-def random_walk_noise(window: Tensor, std_last_step: float, randn_like=torch.randn_like) -> Tensor:
+def random_walk_noise(
+    window: Tensor, std_last_step: Tensor | float, randn_like=torch.randn_like
+) -> Tensor:
     """(N, C + 1, 2) position noise of Sanchez-Gonzalez et al. (2020) for a (N, C + 1, 2) window.
 
     The C velocities get a random walk: independent steps N(0, (std / sqrt(C))^2), summed from the
     oldest velocity to the newest, so the velocity noise of slot k (1 = oldest) has variance
     k std^2 / C and the newest has std ``std_last_step``. The positions integrate that velocity
     noise, starting from zero noise at the oldest position (learning_to_simulate,
-    ``get_random_walk_noise_for_position_sequence``).
+    ``get_random_walk_noise_for_position_sequence``). ``std_last_step``: a float, or (N, 1, 1)
+    per particle.
     """
     c = window.shape[1] - 1
     velocity_noise = (randn_like(window[:, 1:]) * (std_last_step / c**0.5)).cumsum(1)
@@ -167,25 +190,31 @@ def build_graph(
     target: Tensor | None = None,
     noise: NoiseConfig | None = None,
     generator: torch.Generator | None = None,
+    material: Tensor | None = None,
 ) -> Graph:
     """Graph of a batch of states: edges within R, normalised node and edge features, noise.
 
     ``target`` is the raw acceleration x_{t+1} - 2 x_t + x_{t-1}; with random-walk noise it is
     corrected so that the model learns to undo the noise (Sanchez-Gonzalez et al. 2020).
+    ``material`` (S,): each state's class index, for ``noise.velocity_scale``.
     """
     noise = noise if noise is not None and noise.kind != "none" else None
 
     def randn_like(x: Tensor) -> Tensor:
         return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
+    factor = 1.0
+    if noise is not None and noise.velocity_scale:
+        factor = noise.velocity_factor(material)
+        factor = factor[batch].to(window.dtype)[:, None, None] if torch.is_tensor(factor) else 1.0
     if noise is not None and noise.kind == "random_walk":
-        walk = random_walk_noise(window, noise.random_walk_std, randn_like)
+        walk = random_walk_noise(window, noise.random_walk_std * factor, randn_like)
         window = window + walk
         if target is not None:  # x_{t+1} + n_t - 2 (x_t + n_t) + (x_{t-1} + n_{t-1})
             target = target - walk[:, -1] + walk[:, -2]
     vel = velocities(window)  # (N, C, 2)
     if noise is not None and noise.kind == "gaussian" and noise.velocity_std > 0:
-        vel_noise = randn_like(vel) * noise.velocity_std
+        vel_noise = randn_like(vel) * (noise.velocity_std * factor)
         vel = vel + vel_noise
         if noise.correct_target and target is not None:  # v_t + n_t + a_t - n_t = v_{t+1}
             target = target - vel_noise[:, 0]
