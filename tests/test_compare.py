@@ -116,7 +116,7 @@ def test_compare_errors(store, capsys):
     bare = store["bare"]
     with pytest.raises(
         compare.MissingEvaluation,
-        match=rf"run {bare} has no evaluation/one_step.json.*python -m vdgns.evaluate --run-id {bare}",
+        match=rf"run {bare} has no evaluation/one_step.json.*python -m vdgns.evaluate --run_id {bare}",
     ):
         compare.compare(uri, vdgns_run=store["vdgns"], baseline_run=bare, log=False)
     # through the command line: one line on stderr, exit status 2

@@ -41,7 +41,7 @@ def test_probe_learns_the_training_videos_and_logs_a_run(tiny_data, tmp_path):
 def test_probe_bad_input(tmp_path):
     with pytest.raises(UsageError, match="--steps must be >= 1"):
         probe.main(["--steps", "0"])
-    with pytest.raises(UsageError, match="--video-frames must be >= 1"):
+    with pytest.raises(UsageError, match="--video_frames must be >= 1"):
         probe.main(["--video-frames", "0"])
     with pytest.raises(Exception, match="does not exist"):
         probe.main(["--data.root", str(tmp_path / "nowhere")])

@@ -186,8 +186,8 @@ def test_command_line_errors(runs, tmp_path, capsys, monkeypatch):
         (sim_args(runs, "vdgns", "--test-video", "0", "--disc", "0.9", "0.5", "0.2"),
          "leaves the box: the walls are at x in"),
         (sim_args(runs, "vdgns", "--test-video", "99", "--test-state", "0"),
-         "--test-video 99 is out of range: .* holds 8 test trajectories"),
-        (sim_args(runs, "vdgns", "--test-state", "0"), "add --video FILE or --test-video K"),
+         "--test_video 99 is out of range: .* holds 8 test trajectories"),
+        (sim_args(runs, "vdgns", "--test-state", "0"), "add --video FILE or --test_video K"),
         (sim_args(runs, "vdgns", "--test-video", "0", "--test-state", "0", "--out", "x.txt"),
          "write .h5 or .npz"),
     ]  # fmt: skip

@@ -1,4 +1,4 @@
-"""``python -m vdgns.compare [--vdgns RUN_ID] [--baseline RUN_ID] [--experiment vdgns]``
+"""``python -m vdgns.compare [--vdgns RUN_ID] [--baseline RUN_ID] [--mlflow.experiment vdgns]``
 
 Puts a VDGNS run and a baseline run side by side, as the paper's Table 1 and the top-middle panel
 of Figure 1, from the evaluation each run logged (``evaluation/one_step.json`` and
@@ -19,7 +19,6 @@ well P tells the material of unseen videos) also ``comparison/encoding.md`` and
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from vdgns import tracking
-from vdgns.config import add_tracking_argument
+from vdgns.config import CommandParser, add_tracking_argument
 from vdgns.tracking import TrackingError
 
 ONE_STEP = "evaluation/one_step.json"
@@ -116,7 +115,7 @@ def find_run(uri: str, experiment: str, model: str, run_id: str | None = None):
         raise TrackingError(
             f"no FINISHED {model} run in experiment {experiment!r} of {uri}: train one with "
             f"`python -m vdgns.fit --model {model}`, or pass --{model} RUN_ID "
-            f"(and --experiment / --mlflow.tracking_uri if it lives elsewhere)"
+            f"(and --mlflow.experiment / --mlflow.tracking_uri if it lives elsewhere)"
         )
     return run
 
@@ -133,7 +132,7 @@ def _read_json(client, run_id: str, path: str, dst: str, required: bool = True) 
         why = f" (its evaluation failed: see {failed})" if failed in errors else ""
         raise MissingEvaluation(
             f"run {run_id} has no {path}{why}: evaluate it with "
-            f"`python -m vdgns.evaluate --run-id {run_id}`"
+            f"`python -m vdgns.evaluate --run_id {run_id}`"
         )
     local = client.download_artifacts(run_id, path, dst)
     try:
@@ -141,7 +140,7 @@ def _read_json(client, run_id: str, path: str, dst: str, required: bool = True) 
     except json.JSONDecodeError as e:
         raise MissingEvaluation(
             f"run {run_id}: {path} is not valid JSON ({e}); re-evaluate it with "
-            f"`python -m vdgns.evaluate --run-id {run_id}`"
+            f"`python -m vdgns.evaluate --run_id {run_id}`"
         ) from None
 
 
@@ -163,12 +162,12 @@ def load_evaluation(uri: str, run) -> Evaluation:
         if not {"mean", "std", "ci95"} <= set(row):
             raise MissingEvaluation(
                 f"run {run_id}: {ONE_STEP} entry {m!r} lacks mean/std/ci95 (has {sorted(row)}); "
-                f"re-evaluate with `python -m vdgns.evaluate --run-id {run_id}`"
+                f"re-evaluate with `python -m vdgns.evaluate --run_id {run_id}`"
             )
     if not one_step:
         raise MissingEvaluation(
             f"run {run_id}: {ONE_STEP} holds no material; re-evaluate with "
-            f"`python -m vdgns.evaluate --run-id {run_id}`"
+            f"`python -m vdgns.evaluate --run_id {run_id}`"
         )
     materials = roll.get("materials") or {}
     time = np.asarray(roll["time"], dtype=float) if "time" in roll else None
@@ -204,7 +203,7 @@ def common_time(evaluations: Sequence[Evaluation]) -> np.ndarray | None:
             raise MissingEvaluation(
                 f"the rollouts of runs {first.run_id} and {e.run_id} have different time axes "
                 f"({first.time[0]:.2f}..{first.time[-1]:.2f} s vs {e.time[0]:.2f}..{e.time[-1]:.2f}"
-                f" s): evaluate both with the same settings (`python -m vdgns.evaluate --run-id ID`)"
+                f" s): evaluate both with the same settings (`python -m vdgns.evaluate --run_id ID`)"
             )
     return first.time[:n]
 
@@ -392,7 +391,7 @@ def compare(
             f"WARNING: the rollouts differ in their integrator walls (vdgns run: walls="
             f"{walls[0]}, baseline run: walls={walls[1]}): the rollout curves do not compare like "
             f"with like; re-evaluate one with the other's `walls` "
-            f"(`python -m vdgns.evaluate --run-id ID`)",
+            f"(`python -m vdgns.evaluate --run_id ID`)",
             file=sys.stderr,
         )
     if log:
@@ -403,25 +402,29 @@ def compare(
 # --------------------------------------------------------------------------- command line
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m vdgns.compare",
-        description="Table 1 and the rollout-error panel of a VDGNS run beside a baseline run, "
+def _parser() -> CommandParser:
+    p = CommandParser(
+        "python -m vdgns.compare",
+        "Table 1 and the rollout-error panel of a VDGNS run beside a baseline run, "
         "logged as a new MLflow run (kind=comparison).",
+        config_file=True,
     )
-    p.add_argument("--vdgns", metavar="RUN_ID", help="VDGNS run (default: latest FINISHED)")
-    p.add_argument("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
-    p.add_argument("--experiment", default="vdgns", help="MLflow experiment (default: vdgns)")
-    add_tracking_argument(p)
+    p.add_option("--vdgns", metavar="RUN_ID", help="VDGNS run (default: latest FINISHED)")
+    p.add_option("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
+    add_tracking_argument(p, experiment="vdgns")
     return p
+
+
+def parse_args(argv: list[str] | None = None):
+    return _parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> str | None:
     """Run the comparison, print Table 1 (x1e-8) and the new run; returns the new run id."""
-    args = _parser().parse_args(argv)
+    args = parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    uri = tracking.resolve_tracking_uri(args.tracking_uri)
-    cmp = compare(uri, args.experiment, args.vdgns, args.baseline)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
+    cmp = compare(uri, args.mlflow.experiment, args.vdgns, args.baseline)
     print(
         f"Table 1: one-step MSE [x{SCALE:g}], VDGNS run {cmp.vdgns.run_id} vs baseline run "
         f"{cmp.baseline.run_id}\n"
@@ -431,7 +434,7 @@ def main(argv: list[str] | None = None) -> str | None:
     if enc_md is None:
         print(
             f"note: VDGNS run {cmp.vdgns.run_id} has no eval/encoding/* metrics (P of unseen "
-            f"videos): `python -m vdgns.evaluate --run-id {cmp.vdgns.run_id}` logs them\n"
+            f"videos): `python -m vdgns.evaluate --run_id {cmp.vdgns.run_id}` logs them\n"
         )
     else:
         print(enc_md)
@@ -440,7 +443,7 @@ def main(argv: list[str] | None = None) -> str | None:
     import mlflow
 
     exp = mlflow.MlflowClient(tracking_uri=uri).get_run(cmp.run_id).info.experiment_id
-    print(f"comparison run {cmp.run_id} in experiment {args.experiment!r} [{uri}]")
+    print(f"comparison run {cmp.run_id} in experiment {args.mlflow.experiment!r} [{uri}]")
     print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{cmp.run_id}")
     return cmp.run_id
 

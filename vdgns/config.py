@@ -1,4 +1,10 @@
-"""Where the defaults live (``conf/``) and how configuration files layer, for every command.
+"""Where the defaults live (``conf/``), how configuration files layer, and the command line of
+every command.
+
+Every command spells its options as LightningCLI does in ``vdgns.fit``: dots between levels,
+underscores inside a name (``--run_id``, ``--data.root``, ``--mlflow.tracking_uri``); the older
+dashed spellings (``--run-id``, ``--data-root``, ``--tracking-uri``) are aliases
+(:class:`CommandParser`). The options several commands share are defined once here.
 
 ``vdgns.fit`` reads the files through LightningCLI (jsonargparse); ``vdgns.evaluate`` and
 ``vdgns.probe`` read the same files through :func:`layered`, with jsonargparse's rule: a later
@@ -9,6 +15,7 @@ replaces the earlier one. A trained run's own configuration is its logged ``conf
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -20,42 +27,167 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 PRESETS = ("paper", "tiny")
 
 
-def boolean(text: str) -> bool:
+class CommandParser:
+    """The command line of a command: a :class:`jsonargparse.ArgumentParser` whose options are
+    spelled as ``vdgns.fit``'s (``--run_id``, ``--data.root``, ``--mlflow.tracking_uri``), each
+    also accepted in its older dashed spelling (``--run-id``, ``--data-root``,
+    ``--tracking-uri``), and whose errors are one :class:`UsageError` line naming the option.
+
+    ``config_file=True`` adds ``--config FILE`` (a YAML file of the command's options, as
+    LightningCLI reads one) and ``--print_config``; ``raw_description`` keeps the description's
+    line breaks (an examples block). Use :meth:`add_option` for every option so
+    that the dashed alias comes with it.
+    """
+
+    def __init__(
+        self,
+        prog: str,
+        description: str | None = None,
+        config_file: bool = False,
+        raw_description: bool = False,
+    ):
+        import argparse
+
+        from jsonargparse import ActionConfigFile, ArgumentParser
+
+        self.prog = prog
+        self.parser = ArgumentParser(
+            prog=prog,
+            description=description,
+            exit_on_error=False,
+            **(
+                {"formatter_class": argparse.RawDescriptionHelpFormatter} if raw_description else {}
+            ),
+        )
+        if config_file:
+            self.parser.add_argument(
+                "--config",
+                action=ActionConfigFile,
+                help="a YAML file of these options (--print_config writes one)",
+            )
+
+    def add_option(self, name: str, *aliases: str, **kwargs):
+        """``name`` (``--run_id``, ``--data.root``), its dashed spelling where a level is one
+        word with underscores (``--run-id``), and ``aliases`` (older spellings); ``kwargs`` as
+        ``argparse``'s ``add_argument``."""
+        names = [name]
+        if "." not in name and "_" in name:
+            names.append(name.replace("_", "-"))
+        names += [a for a in aliases if a not in names]
+        return self.parser.add_argument(*names, **kwargs)
+
+    def add_mutually_exclusive_group(self, required: bool = False) -> CommandParser:
+        """A group of options of which at most one (``required``: exactly one) is given."""
+        group = object.__new__(CommandParser)
+        group.prog, group.parser = (
+            self.prog,
+            self.parser.add_mutually_exclusive_group(required=required),
+        )
+        return group
+
+    def parse_args(self, argv: list[str] | None = None):
+        """The options of ``argv`` as a nested namespace (``args.data.root``); a bad option is
+        a :class:`UsageError`: ``--help`` and ``--print_config`` print and exit."""
+        import argparse
+
+        try:
+            return self.parser.parse_args(argv)
+        except argparse.ArgumentError as e:
+            raise UsageError(
+                f"{self._one_line(str(e))}; `{self.prog} --help` lists every option"
+            ) from None
+
+    def _one_line(self, message: str) -> str:
+        import difflib
+
+        known = [k for k in self.parser._option_string_actions if k.startswith("--")]
+        unknown = re.fullmatch(r"unrecognized arguments: (.*)", message, re.S)
+        if unknown:
+            bad = []
+            tokens = unknown[1].split()
+            for token in [t for t in tokens if t.startswith("-")] or tokens:
+                close = difflib.get_close_matches(token.split("=")[0], known, n=2, cutoff=0.6)
+                bad.append(token + (f" (did you mean {' or '.join(close)}?)" if close else ""))
+            message = f"unknown option{'s' if len(bad) > 1 else ''} {', '.join(bad)}"
+        required = re.fullmatch(r"the following arguments are required: (.*)", message, re.S)
+        if required:
+            names = ", ".join(f"--{n.strip()}" for n in required[1].split(","))
+            message = f"{names} is required"
+        key = re.match(r'Parser key "([^"]+)":\s*(.*)', message, re.S)
+        if key:
+            message = f"--{key[1]}: {key[2]}"
+        message = re.sub(r"<class '(\w+)'>", r"\1", message)
+        return " ".join(message.split())
+
+
+def boolean(text: str | bool) -> bool:
     """An option's ``true``/``false`` (``--data.verify false``, as jsonargparse spells it)."""
     import argparse
 
-    if text.lower() not in ("true", "false", "1", "0"):
+    if isinstance(text, bool):
+        return text
+    if str(text).lower() not in ("true", "false", "1", "0"):
         raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-    return text.lower() in ("true", "1")
+    return str(text).lower() in ("true", "1")
 
 
-def add_tracking_argument(parser) -> None:
-    """``--mlflow.tracking_uri`` (``--tracking-uri``): the MLflow store a command reads or logs to."""
+def add_tracking_argument(
+    parser: CommandParser, experiment: str | None = None, run_name: bool = False
+) -> None:
+    """``--mlflow.tracking_uri`` (``--tracking-uri``): the MLflow store a command reads or logs
+    to; with ``experiment`` (its default) ``--mlflow.experiment`` (``--experiment``), with
+    ``run_name`` ``--mlflow.run_name`` (``--run-name``): ``vdgns.fit``'s ``mlflow`` options."""
     from vdgns.tracking import DEFAULT_TRACKING_URI
 
-    parser.add_argument(
+    parser.add_option(
         "--mlflow.tracking_uri",
         "--tracking-uri",
-        dest="tracking_uri",
         default=None,
+        metavar="URI",
         help=f"MLflow store (default: $MLFLOW_TRACKING_URI or {DEFAULT_TRACKING_URI})",
     )
+    if experiment is not None:
+        parser.add_option(
+            "--mlflow.experiment",
+            "--experiment",
+            default=experiment,
+            metavar="NAME",
+            help=f"MLflow experiment (default: {experiment})",
+        )
+    if run_name:
+        parser.add_option(
+            "--mlflow.run_name", "--run-name", default=None, metavar="NAME", help="MLflow run name"
+        )
 
 
-def add_data_arguments(parser, verify: bool = True) -> None:
-    """``--data.root`` (``--data-root``; default: the run's) and, with ``verify``,
-    ``--data.verify``: the options of a command that reads a trained run's data set."""
-    parser.add_argument(
+def add_run_arguments(parser: CommandParser) -> None:
+    """``--run_id`` (``--run-id``, required) and ``--checkpoint``: the trained run a command
+    reads (:func:`vdgns.tracking.load_model`)."""
+    parser.add_option(
+        "--run_id",
+        required=True,
+        metavar="ID",
+        help="MLflow run of `python -m vdgns.fit` (its model)",
+    )
+    parser.add_option(
+        "--checkpoint", default=None, metavar="PATH", help="a .ckpt of the run instead of its model"
+    )
+
+
+def add_data_arguments(parser: CommandParser, verify: bool = True, root: str | None = None) -> None:
+    """``--data.root`` (``--data-root``; default ``root``, else the run's) and, with ``verify``,
+    ``--data.verify``: the options of a command that reads a data set."""
+    where = root or "the run's data.root"
+    parser.add_option(
         "--data.root",
         "--data-root",
-        dest="data_root",
-        default=None,
-        help="data folder (default: the run's data.root)",
+        default=root,
+        metavar="DIR",
+        help=f"data folder (default: {where})",
     )
     if verify:
-        parser.add_argument(
+        parser.add_option(
             "--data.verify",
-            dest="data_verify",
             type=boolean,
             default=None,
             metavar="BOOL",

@@ -1,4 +1,4 @@
-"""``python -m vdgns.evaluate --run-id ID [--mlflow.tracking_uri URI] [--checkpoint PATH]
+"""``python -m vdgns.evaluate --run_id ID [--mlflow.tracking_uri URI] [--checkpoint PATH]
 [--data.root DIR] [--preset paper|tiny] [--config FILE]``
 
 Re-runs the paper's evaluation (:mod:`vdgns.evaluation.callbacks`) on a trained run and logs it into that
@@ -8,52 +8,65 @@ section of its logged ``config.yaml`` (``--data.root`` moves it); the evaluation
 preset (the run's ``preset`` tag by default) in ``conf/fit/``, or of the ``trainer.callbacks``
 list of ``--config``. Examples::
 
-    python -m vdgns.evaluate --run-id 0123abcd...
-    python -m vdgns.evaluate --run-id 0123abcd... --preset tiny --data.root data/tiny
-    python -m vdgns.evaluate --run-id 0123abcd... --checkpoint checkpoints/1/0123abcd.../best.ckpt
+    python -m vdgns.evaluate --run_id 0123abcd...
+    python -m vdgns.evaluate --run_id 0123abcd... --preset tiny --data.root data/tiny
+    python -m vdgns.evaluate --run_id 0123abcd... --checkpoint checkpoints/1/0123abcd.../best.ckpt
 """
 
 from __future__ import annotations
 
-import argparse
 import inspect
 import os
 import sys
 
 from vdgns import tracking
-from vdgns.config import PRESETS, add_data_arguments, add_tracking_argument
+from vdgns.config import (
+    PRESETS,
+    CommandParser,
+    add_data_arguments,
+    add_run_arguments,
+    add_tracking_argument,
+)
 from vdgns.errors import UsageError
 
 #: Metrics whose last step is the run's last training step (Lightning logs ``epoch`` with all).
 STEP_KEYS = ("epoch", "train/loss", "val/loss")
 
 
-def _batches(text: str) -> int | float:
+def _batches(text: str | int | float) -> int | float:
     """Lightning's limit convention: "3" is three batches, "0.5" half of them, "1.0" all."""
-    return int(text) if text.isdigit() else float(text)
+    import argparse
+
+    if isinstance(text, int | float):
+        return text
+    try:
+        return int(text) if text.isdigit() else float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a fraction (1.0 = all) or a count of batches, got {text!r}"
+        ) from None
 
 
-def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="python -m vdgns.evaluate",
-        description="Evaluate a trained vdgns/baseline run (Table 1, Figure 1, rollouts) and "
+def parse_args(argv: list[str]):
+    p = CommandParser(
+        "python -m vdgns.evaluate",
+        "Evaluate a trained vdgns/baseline run (Table 1, Figure 1, rollouts) and "
         "log the results into the same MLflow run.",
     )
-    p.add_argument("--run-id", required=True, help="the MLflow run to evaluate and log into")
+    add_run_arguments(p)
     add_tracking_argument(p)
-    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
     add_data_arguments(p)
-    p.add_argument(
+    p.add_option(
         "--preset", choices=PRESETS, default=None, help="evaluation sizes (default: run's tag)"
     )
-    p.add_argument(
+    p.add_option(
         "--config",
         default=None,
         help="a YAML file whose trainer.callbacks list replaces the preset's (vdgns.fit layout)",
     )
-    p.add_argument("--accelerator", default="auto", help="Lightning accelerator (auto, cpu, gpu)")
-    p.add_argument(
-        "--limit-test-batches",
+    p.add_option("--accelerator", default="auto", help="Lightning accelerator (auto, cpu, gpu)")
+    p.add_option(
+        "--limit_test_batches",
         type=_batches,
         default=1.0,
         help="test batches of the test loop's test/* metrics: a fraction (1.0 = all) or a count",
@@ -110,14 +123,14 @@ def _last_step(uri: str, run_id: str) -> int | None:
 def main(argv: list[str] | None = None) -> dict[str, list[str]]:
     """Evaluate; returns ``{callback key: names logged}``."""
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
-    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     tracking.configure_client()
     tracking.prepare_store(uri)
     run = tracking.get_run(uri, args.run_id)
     tags = run.data.tags
     preset = args.preset or (tags.get("preset") if tags.get("preset") in PRESETS else "paper")
-    dm = datamodule_from_run(tracking.run_config(uri, run), args.data_root, args.data_verify)
+    dm = datamodule_from_run(tracking.run_config(uri, run), args.data.root, args.data.verify)
     if tags.get("dataset_hash") not in (None, dm.dataset_hash):
         print(
             f"WARNING: {dm.root} is data set {dm.dataset_hash}, the run trained on "

@@ -8,11 +8,11 @@ bounds what VDGNS can learn from the same videos; the gap between training and t
 says whether the data set has enough videos for the encoder to generalise.
 
 Logs a run (tag ``kind=probe``) to MLflow: accuracy and silhouette of P on both splits every
-``--eval-every`` steps (``probe/*``), and the final confusion matrix (``probe/confusion.md``,
+``--eval_every`` steps (``probe/*``), and the final confusion matrix (``probe/confusion.md``,
 ``probe/probe.json``). Examples::
 
     python -m vdgns.probe                                       # the paper data, 3000 steps
-    python -m vdgns.probe --data.root data/tiny --steps 20 --eval-every 10
+    python -m vdgns.probe --data.root data/tiny --steps 20 --eval_every 10
     python -m vdgns.probe --video_encoder.pixel_offset 0 --lr 1e-5
     python -m vdgns.probe --data.appearance.kind random          # re-render every draw
     python -m vdgns.probe --data.appearance.kind random --data.appearance.held_out_backgrounds 3
@@ -25,7 +25,6 @@ is reported apart (``probe/test_accuracy_held_out_backgrounds``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -41,7 +40,7 @@ from mlflow.entities import Metric, Param
 from sklearn.metrics import confusion_matrix
 
 from vdgns import tracking
-from vdgns.config import add_tracking_argument, boolean
+from vdgns.config import CommandParser, add_data_arguments, add_tracking_argument, boolean
 from vdgns.data import schema
 from vdgns.data.appearance import KINDS, AppearanceConfig
 from vdgns.data.dataset import DataError, StateDataset, resolve_root
@@ -120,70 +119,52 @@ def encoder_config(overrides: dict, config: Path | None = None) -> VideoEncoderC
     return _layered(VideoEncoderConfig, ("model", "video_encoder"), overrides, config)
 
 
-def _int_list(text: str) -> list[int]:
+def _int_list(text: str | list[int]) -> list[int]:
+    if isinstance(text, list):
+        return [int(x) for x in text]
     return [int(x) for x in text.split(",") if x.strip()]
 
 
-def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="python -m vdgns.probe",
-        description=__doc__.split("\n\n")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--data.root", dest="root", default="data/paper", help="data set folder")
-    p.add_argument(
+def parse_args(argv: list[str]):
+    p = CommandParser("python -m vdgns.probe", __doc__.split("\n\n")[1], raw_description=True)
+    add_data_arguments(p, root="data/paper")
+    p.add_option(
         "--config",
         type=Path,
         default=None,
         help="a vdgns.fit config file whose model.video_encoder and data.appearance apply "
         "(e.g. conf/paper_exact.yaml); options given here override it",
     )
-    p.add_argument(
-        "--data.verify",
-        dest="verify",
-        type=boolean,
-        default=True,
-        metavar="BOOL",
-        help="check the files' sha256 against metadata.json (cached per file version); false "
-        "trusts them unread",
-    )
-    p.add_argument("--steps", type=int, default=3000, help="optimiser steps")
-    p.add_argument("--batch-size", type=int, default=8, help="videos per step (the paper's 8)")
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (VDGNS's 1e-4)")
-    p.add_argument("--eval-every", type=int, default=500, help="steps between evaluations")
-    p.add_argument("--video-frames", type=int, default=None, help="first frames of each video")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--experiment", default="vdgns-probe", help="MLflow experiment")
-    add_tracking_argument(p)
-    p.add_argument("--run-name", default=None)
+    p.add_option("--steps", type=int, default=3000, help="optimiser steps")
+    p.add_option("--batch_size", type=int, default=8, help="videos per step (the paper's 8)")
+    p.add_option("--lr", type=float, default=1e-4, help="Adam learning rate (VDGNS's 1e-4)")
+    p.add_option("--eval_every", type=int, default=500, help="steps between evaluations")
+    p.add_option("--video_frames", type=int, default=None, help="first frames of each video")
+    p.add_option("--seed", type=int, default=0)
+    add_tracking_argument(p, experiment="vdgns-probe", run_name=True)
     for f in fields(VideoEncoderConfig):
         layers = f.name in ("frame_layers", "conv_channels")
         kind = {"pixel_offset": float, "motion_threshold": float, "inputs": str}.get(
             f.name, _int_list if layers else int
         )
-        p.add_argument(
+        p.add_option(
             f"--video_encoder.{f.name}",
-            dest=f"ve_{f.name}",
             type=kind,
             default=None,
             help=f"video encoder {f.name}{' as 256,192,192' if layers else ''}"
             " (default: conf/model/vdgns.yaml)",
         )
-    p.add_argument("--data.appearance.kind", dest="ap_kind", choices=KINDS, default=None)
-    p.add_argument(
-        "--data.appearance.mirror", dest="ap_mirror", type=boolean, default=None, metavar="BOOL"
-    )
-    p.add_argument("--data.appearance.backgrounds", dest="ap_backgrounds", default=None)
-    p.add_argument(
-        "--data.appearance.held_out_backgrounds", dest="ap_held_out_backgrounds", type=int
-    )
+    p.add_option("--data.appearance.kind", choices=KINDS, default=None)
+    p.add_option("--data.appearance.mirror", type=boolean, default=None, metavar="BOOL")
+    p.add_option("--data.appearance.backgrounds", default=None)
+    p.add_option("--data.appearance.held_out_backgrounds", type=int)
     a = p.parse_args(argv)
     for name in ("steps", "batch_size", "eval_every"):
         if getattr(a, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+            raise UsageError(f"--{name} must be >= 1, got {getattr(a, name)}")
     if a.video_frames is not None and a.video_frames < 1:
         raise UsageError(
-            f"--video-frames must be >= 1 (or left out: every frame), got {a.video_frames}"
+            f"--video_frames must be >= 1 (or left out: every frame), got {a.video_frames}"
         )
     return a
 
@@ -209,16 +190,16 @@ def confusion_markdown(labels: np.ndarray, pred: np.ndarray) -> tuple[str, list[
 
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(sys.argv[1:] if argv is None else argv)
-    root = resolve_root(a.root)
+    root = resolve_root(a.data.root)
     meta = schema.load_metadata(root)
-    verification = schema.verify_files(root, meta, skip=not a.verify)
+    verification = schema.verify_files(root, meta, skip=a.data.verify is False)
     train_v, train_y = load_videos(root, "train", a.video_frames)
     test_v, test_y = load_videos(root, "test", a.video_frames)
     ve = encoder_config(
-        {f.name: getattr(a, f"ve_{f.name}") for f in fields(VideoEncoderConfig)}, a.config
+        {f.name: a.video_encoder[f.name] for f in fields(VideoEncoderConfig)}, a.config
     )
     ap = appearance_config(
-        {f.name: getattr(a, f"ap_{f.name}") for f in fields(AppearanceConfig)}, a.config
+        {f.name: a.data.appearance.get(f.name) for f in fields(AppearanceConfig)}, a.config
     )
     # the training videos as training re-renders them (None: the stored ones)
     train_ds = StateDataset(
@@ -238,16 +219,16 @@ def main(argv: list[str] | None = None) -> dict:
     gen = torch.Generator().manual_seed(a.seed)
     y = torch.from_numpy(train_y)
 
-    uri = tracking.resolve_tracking_uri(a.tracking_uri)
+    uri = tracking.resolve_tracking_uri(a.mlflow.tracking_uri)
     tracking.prepare_store(uri)
     from vdgns.tracking.version import code_version
 
     # the client, not MLflow's fluent API: no process-wide active run or experiment is left
     # behind for a later command in the same process (a notebook, a test)
     client = mlflow.MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(a.experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(a.experiment)
-    name = a.run_name or f"probe-{meta.get('name', root.name)}-s{a.seed}"
+    exp = client.get_experiment_by_name(a.mlflow.experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(a.mlflow.experiment)
+    name = a.mlflow.run_name or f"probe-{meta.get('name', root.name)}-s{a.seed}"
     history = []
     tags = {
         "kind": "probe",

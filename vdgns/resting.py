@@ -1,4 +1,4 @@
-"""``python -m vdgns.resting --run-id ID``: does a trained simulator keep a resting pile at rest?
+"""``python -m vdgns.resting --run_id ID``: does a trained simulator keep a resting pile at rest?
 
 From every test state of sand or snow that is at rest at frame ``start`` (2 s: no particle
 faster than :data:`REST_SPEED`), the model is rolled out ``steps`` frames (300) with and without
@@ -16,7 +16,6 @@ Prints a markdown table and writes the numbers as JSON (``--out``); logs nothing
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -26,7 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vdgns.config import add_data_arguments, add_tracking_argument
+from vdgns.config import (
+    CommandParser,
+    add_data_arguments,
+    add_run_arguments,
+    add_tracking_argument,
+)
 
 #: A state is at rest when no particle moves more than this (box units per frame) at ``start``.
 REST_SPEED = 1e-4
@@ -240,25 +244,28 @@ def _jsonable(r: RestingResult) -> dict:
     return conv(asdict(r))
 
 
+def parse_args(argv: list[str] | None = None):
+    p = CommandParser("python -m vdgns.resting", __doc__.split("\n")[0], config_file=True)
+    add_run_arguments(p)
+    p.add_option("--materials", nargs="+", default=["sand", "snow"])
+    p.add_option("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
+    p.add_option("--steps", type=int, default=300, help="predicted frames (default 300)")
+    add_data_arguments(p, verify=False)
+    p.add_option("--out", type=Path, default=None, help="write the numbers as JSON here")
+    add_tracking_argument(p)
+    return p.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> list[RestingResult]:
     from vdgns import tracking
     from vdgns.data.datamodule import VideoStateDataModule
     from vdgns.simulate import load_trained_run
 
-    p = argparse.ArgumentParser(prog="python -m vdgns.resting", description=__doc__.split("\n")[0])
-    p.add_argument("--run-id", required=True, help="MLflow run of `python -m vdgns.fit`")
-    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
-    p.add_argument("--materials", nargs="+", default=["sand", "snow"])
-    p.add_argument("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
-    p.add_argument("--steps", type=int, default=300, help="predicted frames (default 300)")
-    add_data_arguments(p, verify=False)
-    p.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
-    add_tracking_argument(p)
-    args = p.parse_args(argv)
+    args = parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     trained = load_trained_run(uri, args.run_id, checkpoint=args.checkpoint)
-    dm = VideoStateDataModule(root=str(trained.data_root(args.data_root)))
+    dm = VideoStateDataModule(root=str(trained.data_root(args.data.root)))
     results = [
         resting_pile(trained.model, dm, m, start=args.start, steps=args.steps)
         for m in args.materials

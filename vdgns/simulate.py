@@ -3,17 +3,17 @@
 Loads a trained VDGNS model from MLflow, infers the physical encoding P of a short video with its
 VideoEncoder, and rolls the GNS out from an initial state of your choice::
 
-    python -m vdgns.simulate --run-id ID --video clip.gif --disc 0.5 0.6 0.2 --seconds 3
-    python -m vdgns.simulate --run-id ID --test-video 3 --test-state 5 --out outputs/traj.npz
+    python -m vdgns.simulate --run_id ID --video clip.gif --disc 0.5 0.6 0.2 --seconds 3
+    python -m vdgns.simulate --run_id ID --test_video 3 --test_state 5 --out outputs/traj.npz
 
 The model is the run's logged model (``--checkpoint PATH``: one of its checkpoints instead;
 :func:`vdgns.tracking.load_model`). The video: ``--video FILE`` (``.npy``/``.npz`` array
 (F, H, W, 3) uint8, ``.gif``, or ``.mp4`` etc., read with imageio's bundled ffmpeg) or
-``--test-video K``, the video of test trajectory K of the run's data set. A video that is
+``--test_video K``, the video of test trajectory K of the run's data set. A video that is
 grey, RGBA, channels-first, float or of another (near-square) size is converted to
 (F, 64, 64, 3) uint8, and every conversion is printed. The initial state: ``--disc CX CY R``,
 a disc of particles at rest sampled as the data generator samples them
-(:func:`data_gen.mpm.make_disc`), or ``--test-state K``, test trajectory K at t = 1 s (where
+(:func:`data_gen.mpm.make_disc`), or ``--test_state K``, test trajectory K at t = 1 s (where
 the evaluation's rollouts start; its true future is stored alongside).
 
 A baseline run takes no video: its P is the one-hot class of ``--material`` (or of the test
@@ -30,7 +30,6 @@ linear probe's probabilities, with the probe's accuracy on the run's unseen test
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -39,9 +38,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from jsonargparse import Namespace
 
 from vdgns import tracking
-from vdgns.config import add_data_arguments, add_tracking_argument
+from vdgns.config import (
+    CommandParser,
+    add_data_arguments,
+    add_run_arguments,
+    add_tracking_argument,
+    boolean,
+)
 from vdgns.data.schema import MATERIALS, VIDEO_SIZE
 from vdgns.errors import UsageError
 
@@ -259,7 +265,7 @@ class TrainedRun:
         if not root:
             raise SimulationError(
                 f"run {self.run_id} records no data.root: pass --data.root DIR (the folder of "
-                f"its data set) for --test-video / --test-state"
+                f"its data set) for --test_video / --test_state"
             )
         return resolve_root(root)
 
@@ -303,7 +309,7 @@ def _split(trained: TrainedRun, path: Path):
     from vdgns.data.dataset import StateDataset
 
     key = str(path)
-    if key not in trained.splits:  # read and checked once, also for --test-video and --test-state
+    if key not in trained.splits:  # read and checked once, also for --test_video and --test_state
         trained.splits[key] = StateDataset(
             path, trained.history, 0, trained.video_frames(), pairing="any"
         )
@@ -319,7 +325,7 @@ def _test_file(trained: TrainedRun, data_root: str | None, verify: bool | None =
     path = schema.split_path(root, "test")
     if not path.exists():
         raise SimulationError(
-            f"{path} does not exist: --test-video / --test-state read the test split of the "
+            f"{path} does not exist: --test_video / --test_state read the test split of the "
             f"run's data set; pass --data.root DIR or {schema.REGENERATE}"
         )
     run_hash, data_meta = trained.tags.get("dataset_hash"), schema.load_metadata(root)
@@ -346,7 +352,7 @@ def read_test_video(
 ) -> tuple[np.ndarray, str, str]:
     """Video (F, 64, 64, 3) uint8 of test trajectory ``k`` (the frames the model trained on)."""
     ds = _test_file(trained, data_root, verify)
-    name = _check_index(k, ds, "--test-video")
+    name = _check_index(k, ds, "--test_video")
     return ds.read_video(k), f"{ds.path}:{name}/video", ds.info.materials[k]
 
 
@@ -355,7 +361,7 @@ def read_test_state(
 ) -> tuple[np.ndarray, np.ndarray, str, str]:
     """Window (N, C + 1, 2) of test trajectory ``k`` at t = 1 s, its true future (T', N, 2)."""
     ds = _test_file(trained, data_root, verify)
-    name = _check_index(k, ds, "--test-state")
+    name = _check_index(k, ds, "--test_state")
     t0, c = trained.first_frame, trained.history
     if t0 + 1 >= ds.info.n_frames:
         raise SimulationError(f"{ds.path}: {name} has only {ds.info.n_frames} frames")
@@ -582,57 +588,67 @@ def write_animation(
 # --------------------------------------------------------------------------- command line
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m vdgns.simulate",
-        description="Simulate the material of a video with a trained VDGNS model (MLflow run).",
+def _parser() -> CommandParser:
+    p = CommandParser(
+        "python -m vdgns.simulate",
+        "Simulate the material of a video with a trained VDGNS model (MLflow run).",
+        config_file=True,
     )
-    p.add_argument("--run-id", required=True, help="MLflow run of `python -m vdgns.fit`")
-    p.add_argument("--checkpoint", default=None, help="a .ckpt of the run instead of its model")
+    add_run_arguments(p)
     v = p.add_mutually_exclusive_group()
-    v.add_argument("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
-    v.add_argument("--test-video", type=int, metavar="K", help="the video of test trajectory K")
+    v.add_option("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
+    v.add_option("--test_video", type=int, metavar="K", help="the video of test trajectory K")
     s = p.add_mutually_exclusive_group(required=True)
-    s.add_argument(
+    s.add_option(
         "--disc", type=float, nargs=3, metavar=("CX", "CY", "R"), help="a disc at rest (box units)"
     )
-    s.add_argument("--test-state", type=int, metavar="K", help="test trajectory K at t = 1 s")
-    p.add_argument(
+    s.add_option("--test_state", type=int, metavar="K", help="test trajectory K at t = 1 s")
+    p.add_option(
         "--material",
         choices=MATERIALS,
         help="the baseline's one-hot class; for VDGNS only a label (colours, the output file)",
     )
-    p.add_argument("--seconds", type=float, default=3.0, help="simulated time (default 3 s)")
-    p.add_argument(
+    p.add_option("--seconds", type=float, default=3.0, help="simulated time (default 3 s)")
+    p.add_option(
         "--walls",
-        action=argparse.BooleanOptionalAction,
+        type=boolean,
+        nargs="?",
+        const=True,
         default=None,
+        metavar="BOOL",
         help="the solver's walls in the integrator: a particle stepped beyond a wall goes back on "
         "it, its velocity into the wall removed (default: vdgns.models.rollout.WALLS, on)",
     )
-    p.add_argument(
+    p.add_option(
+        "--no-walls", dest="walls", action="store_const", const=False, help="--walls false"
+    )
+    p.add_option(
         "--out", type=Path, default=DEFAULT_OUT, help=f"trajectory (default {DEFAULT_OUT})"
     )
-    p.add_argument("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
+    p.add_option("--gif", type=Path, default=None, help="animation (default: --out with .gif)")
     add_data_arguments(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of the disc's particle sampling")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
+    p.add_option("--seed", type=int, default=0, help="seed of the disc's particle sampling")
+    p.add_option("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     add_tracking_argument(p)
     return p
 
 
+def parse_args(argv: list[str] | None = None):
+    return _parser().parse_args(argv)
+
+
 def choose_video(
-    args: argparse.Namespace, trained: TrainedRun, state_material: str | None
+    args: Namespace, trained: TrainedRun, state_material: str | None
 ) -> tuple[np.ndarray | None, str, list[str], str | None]:
     """The encoder's input: (video (F, 64, 64, 3) or None, its source, notes, material label).
 
-    VDGNS needs ``--video`` or ``--test-video``; the baseline needs a material (``--material``,
+    VDGNS needs ``--video`` or ``--test_video``; the baseline needs a material (``--material``,
     else the test state's or test video's) and ignores any video.
     """
     if not trained.model.takes_video:
         material = args.material or state_material
         if args.test_video is not None and material is None:
-            test = read_test_video(trained, args.test_video, args.data_root, args.data_verify)
+            test = read_test_video(trained, args.test_video, args.data.root, args.data.verify)
             material = test[2]
         if material is None:
             raise SimulationError(
@@ -645,7 +661,7 @@ def choose_video(
         return None, f"one-hot {material}", notes, material
     if args.video is None and args.test_video is None:
         raise SimulationError(
-            "a VDGNS run infers the material from a video: add --video FILE or --test-video K"
+            "a VDGNS run infers the material from a video: add --video FILE or --test_video K"
         )
     video_material = None
     if args.video is not None:
@@ -653,7 +669,7 @@ def choose_video(
         source = str(args.video)
     else:
         raw, source, video_material = read_test_video(
-            trained, args.test_video, args.data_root, args.data_verify
+            trained, args.test_video, args.data.root, args.data.verify
         )
         read_notes = []
     video, conversions = to_model_video(raw, name=source)
@@ -666,7 +682,7 @@ def choose_video(
     return video, source, notes, args.material or video_material or state_material
 
 
-def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
+def simulate(args: Namespace) -> tuple[Simulation, TrainedRun]:
     """Everything but the writing: load, read the video, build the state, encode, roll out."""
     from vdgns.evaluation.metrics import wasserstein_curve
 
@@ -674,14 +690,14 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
         raise SimulationError(f"--out {args.out}: write .h5 or .npz")
     if not args.seconds > 0:
         raise SimulationError(f"--seconds {args.seconds:g} must be positive")
-    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     tracking.prepare_store(uri)
     trained = load_trained_run(uri, args.run_id, args.device, args.checkpoint)
     n_steps = max(1, round(args.seconds / trained.dt))
 
     if args.test_state is not None:
         window, truth, state_source, state_material = read_test_state(
-            trained, args.test_state, args.data_root, n_steps, args.data_verify
+            trained, args.test_state, args.data.root, n_steps, args.data.verify
         )
     else:
         truth, state_material = None, None
@@ -695,7 +711,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
     encoding = encode(trained, video, material)
     nearest, nearest_note = None, ""
     if video is not None:
-        nearest, nearest_note = nearest_material(trained, encoding, args.data_root)
+        nearest, nearest_note = nearest_material(trained, encoding, args.data.root)
     positions = roll(trained, window, encoding, n_steps, walls=args.walls)
     error = None
     if truth is not None:
@@ -721,7 +737,7 @@ def simulate(args: argparse.Namespace) -> tuple[Simulation, TrainedRun]:
 
 def main(argv: list[str] | None = None) -> Simulation:
     """Simulate, write the trajectory and the GIF, print what was done; returns the simulation."""
-    args = _parser().parse_args(argv)
+    args = parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     sim, trained = simulate(args)
     n = sim.positions.shape[1]
@@ -769,7 +785,7 @@ def describe_nearest(sim: Simulation, trained: TrainedRun) -> list[str]:
         f"on the run's unseen test videos it is right {acc:.2f} of the time"
         + (f" (chance {chance:.2f})" if chance is not None else "")
         if acc is not None
-        else f"how often it is right is not measured: `python -m vdgns.evaluate --run-id "
+        else f"how often it is right is not measured: `python -m vdgns.evaluate --run_id "
         f"{sim.run_id}` logs eval/encoding/linear_acc_test"
     )
     return [
