@@ -1,4 +1,4 @@
-"""``python -m benchmarks.checksums [--data data/paper]``: what the integrity checks cost.
+"""``python -m benchmarks.checksums [--data.root data/paper]``: what the integrity checks cost.
 
 1. Fletcher-32: the training split rewritten twice into a temporary folder, with the layout of
    files made before the filter (contiguous datasets) and with the generator's own
@@ -14,8 +14,9 @@ Times are the best of ``--repeats`` passes (the machine may be shared).
 
 from __future__ import annotations
 
-import argparse
 import os
+import re
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -84,24 +85,30 @@ def read_times(
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.checksums", description=__doc__)
-    p.add_argument("--data", type=Path, default=Path("data/paper"), help="a data folder")
-    p.add_argument("--windows", type=int, default=5000, help="state windows read per pass")
-    p.add_argument("--videos", type=int, default=500, help="videos read per pass")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--sha256-only", action="store_true", help="only the sha256 verification")
+    from vdgns.config import CommandParser, add_data_arguments
+
+    p = CommandParser("python -m benchmarks.checksums", __doc__, raw_description=True)
+    add_data_arguments(p, verify=False, root="data/paper")
+    p.add_option("--windows", type=int, default=5000, help="state windows read per pass")
+    p.add_option("--videos", type=int, default=500, help="videos read per pass")
+    p.add_option("--repeats", type=int, default=5)
+    p.add_option("--sha256_only", action="store_true", help="only the sha256 verification")
+    # ``--data DIR``, this command's older spelling of --data.root (a group name in jsonargparse)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = [re.sub(r"^--data(?==|$)", "--data.root", token) for token in argv]
     a = p.parse_args(argv)
+    root = Path(a.data.root)
     if not a.sha256_only:
-        fletcher32_cost(a)
-    sha256_cost(a.data)
+        fletcher32_cost(a, root)
+    sha256_cost(root)
 
 
-def fletcher32_cost(a: argparse.Namespace) -> None:
-    train = schema.split_path(a.data, "train")
+def fletcher32_cost(a, root: Path) -> None:
+    train = schema.split_path(root, "train")
     schema.validate(train)
     print(f"Fletcher-32: {train} rewritten both ways")
     print(f"  {'layout':<34} {'MB':>8} {'window':>10} {'video':>9} {'positions':>10}")
-    with tempfile.TemporaryDirectory(dir=a.data.parent) as tmp:
+    with tempfile.TemporaryDirectory(dir=root.parent) as tmp:
         layouts = {"contiguous (before)": False, "chunked + Fletcher-32": True}
         paths = [Path(tmp) / f"{checksums}.h5" for checksums in layouts.values()]
         for path, checksums in zip(paths, layouts.values()):
@@ -136,4 +143,7 @@ def sha256_cost(data: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()

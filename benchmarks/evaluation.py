@@ -1,6 +1,6 @@
 """Where the time of a full evaluation goes: each study of a trained run, by part, beside its floor.
 
-``python -m benchmarks.evaluation --run-id ID [--data-root data/paper] [--studies one_step noise ...]``
+``python -m benchmarks.evaluation --run_id ID [--data.root data/paper] [--studies one_step noise ...]``
 runs the studies of :mod:`vdgns.evaluation.studies` with the sizes of ``conf/fit/default.yaml``
 (what ``default_callbacks("paper")`` runs) on the run's model and prints, per study, its wall
 time and the time inside each part: HDF5 reads, the per-state Python (sample, collate), the
@@ -17,7 +17,6 @@ of a paper run").
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -183,14 +182,21 @@ def floors(model, dm, rounds: int = 5) -> dict:
     return out
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.evaluation", description=__doc__)
-    p.add_argument("--run-id", required=True, help="the MLflow run whose model is evaluated")
-    p.add_argument("--tracking-uri", default="sqlite:///mlflow.db")
-    p.add_argument("--data-root", default=None, help="the data folder (default: the run's)")
-    p.add_argument("--studies", nargs="+", default=list(STUDIES), choices=STUDIES)
-    p.add_argument("--no-floor", action="store_true", help="skip the FLOP floors")
-    p.add_argument("--json", default=None, help="also write the results to this file")
+def parse_args(argv: list[str] | None = None):
+    from vdgns.config import (
+        CommandParser,
+        add_data_arguments,
+        add_run_arguments,
+        add_tracking_argument,
+    )
+
+    p = CommandParser("python -m benchmarks.evaluation", __doc__, raw_description=True)
+    add_run_arguments(p)
+    add_tracking_argument(p)
+    add_data_arguments(p)
+    p.add_option("--studies", nargs="+", default=list(STUDIES), choices=STUDIES)
+    p.add_option("--no_floor", action="store_true", help="skip the FLOP floors")
+    p.add_option("--json", default=None, help="also write the results to this file")
     return p.parse_args(argv)
 
 
@@ -199,9 +205,10 @@ def main(argv: list[str] | None = None) -> dict:
     from vdgns import tracking
     from vdgns.evaluate import datamodule_from_run
 
-    run = tracking.get_run(args.tracking_uri, args.run_id)
-    model = tracking.load_model(args.tracking_uri, run)
-    dm = datamodule_from_run(tracking.run_config(args.tracking_uri, run), args.data_root)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
+    run = tracking.get_run(uri, args.run_id)
+    model = tracking.load_model(uri, run, args.checkpoint)
+    dm = datamodule_from_run(tracking.run_config(uri, run), args.data.root, args.data.verify)
     print(
         f"{model.model_name} run {args.run_id} on {dm.root}, torch threads "
         f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}",
@@ -228,4 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()

@@ -22,7 +22,6 @@ This module never imports torch.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -37,6 +36,8 @@ import numpy as np
 
 from data_gen import generate as gen
 from data_gen.config import ConfigError, apply_overrides, load_preset
+from vdgns.config import CommandParser
+from vdgns.errors import friendly
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results.json"
@@ -489,23 +490,19 @@ def format_report(res: dict) -> str:
     return "\n".join(lines)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.generation",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--preset", default="paper", help="preset name or YAML file (default paper)")
-    p.add_argument(
+def build_parser() -> CommandParser:
+    p = CommandParser("python -m benchmarks.generation", __doc__, raw_description=True)
+    p.add_option("--preset", default="paper", help="preset name or YAML file (default paper)")
+    p.add_option(
         "--quick",
         action="store_true",
         help="about 50 trajectories and a subset of 8 (seconds; for checks)",
     )
-    p.add_argument("--jobs", type=int, help="worker processes (default: the preset's)")
-    p.add_argument("--subset", type=int, help="trajectories of the one-per-launch run (default 32)")
-    p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
-    p.add_argument("--keep", action="store_true", help="keep the temporary data folder")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="override preset values")
+    p.add_option("--jobs", type=int, help="worker processes (default: the preset's)")
+    p.add_option("--subset", type=int, help="trajectories of the one-per-launch run (default 32)")
+    p.add_option("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
+    p.add_option("--keep", action="store_true", help="keep the temporary data folder")
+    p.add_option("overrides", nargs="*", metavar="key=value", help="override preset values")
     return p
 
 
@@ -556,4 +553,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    with friendly():
+        sys.exit(main())

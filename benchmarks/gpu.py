@@ -9,7 +9,6 @@ trajectory on both, and prints steps per second side by side. Not part of CI; wr
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -104,9 +103,11 @@ def rollout_speed(root: Path, device: str, steps: int = 300) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu", description=__doc__)
-    p.add_argument("--gpu-steps", type=int, default=300)
-    p.add_argument("--cpu-steps", type=int, default=40)
+    from vdgns.config import CommandParser
+
+    p = CommandParser("python -m benchmarks.gpu", __doc__, raw_description=True)
+    p.add_option("--gpu_steps", type=int, default=300, help="training steps timed on the GPU")
+    p.add_option("--cpu_steps", type=int, default=40, help="training steps timed on the CPU")
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
         print("no CUDA device: run this on a GPU machine (make bench-gpu)")
@@ -136,4 +137,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from vdgns.errors import friendly
+
+    with friendly():
+        sys.exit(main())

@@ -1,4 +1,4 @@
-"""``python -m benchmarks.learner [--root data/paper] [--quick]``: where the learner's time goes.
+"""``python -m benchmarks.learner [--data.root data/paper] [--quick]``: where the learner's time goes.
 
 Measured on the ``paper`` data set (made first with ``python -m data_gen --preset paper`` when
 ``data/paper`` is missing), on real batches of 8 states from :class:`VideoStateDataModule`
@@ -14,7 +14,7 @@ Measured on the ``paper`` data set (made first with ``python -m data_gen --prese
     run; then the whole Lightning training loop (HDF5 reads, graphs, step, logging);
 (b') the Table 2 video encoder's first layer with the dense and the sparse products
     (:mod:`vdgns.models.video_sparse`) on the batches' videos, their density and difference,
-    and the VDGNS step with each beside the baseline's (alone: ``--video-first-layer``);
+    and the VDGNS step with each beside the baseline's (alone: ``--video_first_layer``);
 (c) rollouts: 300 steps of one test trajectory, and all test trajectories batched, beside the
     MPM solver making the same 3 s (300 frames); then particle-steps per second of 1, 8 and 120
     trajectories batched beside their edge-MLP floor, one step by part and the forward by op,
@@ -30,7 +30,6 @@ CPU that other processes used meanwhile (the honest measure of contention).
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import logging
 import subprocess
@@ -43,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from jsonargparse import Namespace
 
 from benchmarks.flops import (
     first_linear_flops,
@@ -51,6 +51,8 @@ from benchmarks.flops import (
     video_encoder_flops,
 )
 from benchmarks.generation import RESULTS, CpuShare, load_average, machine_info, update_results
+from vdgns.config import CommandParser, add_data_arguments
+from vdgns.errors import friendly
 from vdgns.models.sparse import CSR_LABEL
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,7 +89,7 @@ def ensure_data(root: Path) -> Path:
     if root.resolve() != DEFAULT_ROOT.resolve():
         raise BenchError(
             f"{root} holds no data set (no metadata.json): make it with `python -m data_gen "
-            f"--preset paper --out {root}` or point --root at a folder made by `make data`"
+            f"--preset paper --out {root}` or point --data.root at a folder made by `make data`"
         )
     print(f"{root} is missing: making it with `python -m data_gen --preset paper` (20-30 s)")
     cmd = [sys.executable, "-m", "data_gen", "--preset", "paper", "--out", str(root), "--quiet"]
@@ -1206,52 +1208,48 @@ def format_rollouts(r: dict) -> list[str]:
     return lines
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m benchmarks.learner",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="data set (default data/paper)")
-    p.add_argument("--quick", action="store_true", help="fewer batches and steps (a check)")
-    p.add_argument("--threads", type=int, help="torch threads (default: torch's own)")
-    p.add_argument("--batches", type=int, help="real batches measured (default 10, quick 4)")
-    p.add_argument("--rounds", type=int, help="timing rounds over them (default 3, quick 1)")
-    p.add_argument("--rollout-steps", type=int, help="steps of the single rollout (default 300)")
-    p.add_argument("--batched-steps", type=int, help="steps of the batched rollout (default 10)")
-    p.add_argument(
-        "--rollout-sizes",
+def build_parser() -> CommandParser:
+    p = CommandParser("python -m benchmarks.learner", __doc__, raw_description=True)
+    add_data_arguments(p, verify=False, root=str(DEFAULT_ROOT), aliases=("--root",))
+    p.add_option("--quick", action="store_true", help="fewer batches and steps (a check)")
+    p.add_option("--threads", type=int, help="torch threads (default: torch's own)")
+    p.add_option("--batches", type=int, help="real batches measured (default 10, quick 4)")
+    p.add_option("--rounds", type=int, help="timing rounds over them (default 3, quick 1)")
+    p.add_option("--rollout_steps", type=int, help="steps of the single rollout (default 300)")
+    p.add_option("--batched_steps", type=int, help="steps of the batched rollout (default 10)")
+    p.add_option(
+        "--rollout_sizes",
         type=int,
         nargs="+",
         default=list(ROLLOUT_SIZES),
         help="trajectories per rollout in the particle-steps table (default 1 8 120)",
     )
-    p.add_argument(
-        "--rollout-rounds", type=int, help="interleaved rounds of that table (default 3, quick 1)"
+    p.add_option(
+        "--rollout_rounds", type=int, help="interleaved rounds of that table (default 3, quick 1)"
     )
-    p.add_argument(
+    p.add_option(
         "--evaluation", action="store_true", help="also time the full evaluation (d): long"
     )
-    p.add_argument(
-        "--evaluation-preset",
+    p.add_option(
+        "--evaluation_preset",
         default="paper",
         help="callback sizes of (d): paper (default) or tiny (a smoke test)",
     )
-    p.add_argument(
-        "--video-first-layer",
+    p.add_option(
+        "--video_first_layer",
         action="store_true",
         help="only (b'): the video encoder's first layer and step, dense and sparse (~2 min)",
     )
-    p.add_argument(
+    p.add_option(
         "--rollouts",
         action="store_true",
         help="only (c): rollouts, the particle-steps table and the step's parts (1-2 min)",
     )
-    p.add_argument("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
+    p.add_option("--json", type=Path, default=RESULTS, help=f"results file (default {RESULTS})")
     return p
 
 
-def configure(args: argparse.Namespace) -> argparse.Namespace:
+def configure(args: Namespace) -> Namespace:
     """Fill the defaults that depend on ``--quick``."""
     q = args.quick
     args.batches = args.batches or (4 if q else 10)
@@ -1267,14 +1265,14 @@ def configure(args: argparse.Namespace) -> argparse.Namespace:
     return args
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: Namespace) -> dict:
     """Every measurement; returns the results dictionary."""
     from vdgns.data.datamodule import VideoStateDataModule
 
     if args.threads:
         torch.set_num_threads(args.threads)
     machine = machine_info()
-    root = ensure_data(args.root)
+    root = ensure_data(Path(args.data.root))
     dm = VideoStateDataModule(root=str(root), batch_size=8)
     dm.setup("fit")
     print(f"reading {args.batches} training batches ...", flush=True)
@@ -1334,20 +1332,20 @@ def run(args: argparse.Namespace) -> dict:
     }
 
 
-def _run_alone(args: argparse.Namespace, field: str, bench) -> dict:
+def _run_alone(args: Namespace, field: str, bench) -> dict:
     """One section on the real batches, ``bench(dm, raws)``, with the machine's facts."""
     from vdgns.data.datamodule import VideoStateDataModule
 
     if args.threads:
         torch.set_num_threads(args.threads)
     machine = machine_info()
-    dm = VideoStateDataModule(root=str(ensure_data(args.root)), batch_size=8)
+    dm = VideoStateDataModule(root=str(ensure_data(Path(args.data.root))), batch_size=8)
     dm.setup("fit")
     raws, _ = real_batches(dm, args.batches)
     with CpuShare() as share:
         res = bench(dm, raws)
     return {
-        "root": str(args.root),
+        "root": str(args.data.root),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "machine": machine,
@@ -1358,8 +1356,8 @@ def _run_alone(args: argparse.Namespace, field: str, bench) -> dict:
     }
 
 
-def run_video_first_layer(args: argparse.Namespace) -> dict:
-    """Only (b'), on the real batches: ``python -m benchmarks.learner --video-first-layer``."""
+def run_video_first_layer(args: Namespace) -> dict:
+    """Only (b'), on the real batches: ``python -m benchmarks.learner --video_first_layer``."""
     return _run_alone(
         args, "video_first_layer", lambda dm, raws: bench_video_first_layer(dm, raws, args.rounds)
     )
@@ -1379,7 +1377,7 @@ def briefly_trained(dm, raws: list[dict]):
     return model
 
 
-def run_rollouts(args: argparse.Namespace) -> dict:
+def run_rollouts(args: Namespace) -> dict:
     """Only (c): ``python -m benchmarks.learner --rollouts``."""
     return _run_alone(
         args, "rollout", lambda dm, raws: bench_rollouts(dm, briefly_trained(dm, raws), args)
@@ -1387,7 +1385,7 @@ def run_rollouts(args: argparse.Namespace) -> dict:
 
 
 def _one_section(args, runner, label: str, name: str, lines, field: str) -> int:
-    """Run one section alone (``--video-first-layer``, ``--rollouts``), print and record it."""
+    """Run one section alone (``--video_first_layer``, ``--rollouts``), print and record it."""
     try:
         res = runner(args)
     except BenchError as e:
@@ -1433,4 +1431,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    with friendly():
+        sys.exit(main())

@@ -71,7 +71,7 @@ class CommandParser:
         word with underscores (``--run-id``), and ``aliases`` (older spellings); ``kwargs`` as
         ``argparse``'s ``add_argument``."""
         names = [name]
-        if "." not in name and "_" in name:
+        if name.startswith("--") and "." not in name and "_" in name:
             names.append(name.replace("_", "-"))
         names += [a for a in aliases if a not in names]
         return self.parser.add_argument(*names, **kwargs)
@@ -111,8 +111,9 @@ class CommandParser:
             message = f"unknown option{'s' if len(bad) > 1 else ''} {', '.join(bad)}"
         required = re.fullmatch(r"the following arguments are required: (.*)", message, re.S)
         if required:
-            names = ", ".join(f"--{n.strip()}" for n in required[1].split(","))
-            message = f"{names} is required"
+            flags = {a.dest: a.option_strings[0] for a in self.parser._actions if a.option_strings}
+            names = [n.strip() for n in required[1].split(",")]
+            message = f"{', '.join(flags.get(n, n) for n in names)} is required"
         key = re.match(r'Parser key "([^"]+)":\s*(.*)', message, re.S)
         if key:
             message = f"--{key[1]}: {key[2]}"
@@ -174,13 +175,19 @@ def add_run_arguments(parser: CommandParser) -> None:
     )
 
 
-def add_data_arguments(parser: CommandParser, verify: bool = True, root: str | None = None) -> None:
-    """``--data.root`` (``--data-root``; default ``root``, else the run's) and, with ``verify``,
-    ``--data.verify``: the options of a command that reads a data set."""
+def add_data_arguments(
+    parser: CommandParser,
+    verify: bool = True,
+    root: str | None = None,
+    aliases: tuple[str, ...] = (),
+) -> None:
+    """``--data.root`` (``--data-root`` and ``aliases``; default ``root``, else the run's) and,
+    with ``verify``, ``--data.verify``: the options of a command that reads a data set."""
     where = root or "the run's data.root"
     parser.add_option(
         "--data.root",
         "--data-root",
+        *aliases,
         default=root,
         metavar="DIR",
         help=f"data folder (default: {where})",

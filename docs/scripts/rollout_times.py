@@ -11,7 +11,6 @@ nothing to MLflow (``vdgns.evaluate`` logs the default rollout, with walls).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 from vdgns import tracking
+from vdgns.config import CommandParser, add_tracking_argument
 from vdgns.evaluate import datamodule_from_run
 from vdgns.evaluation import studies
 
@@ -28,13 +28,13 @@ TIMES = (2.0, 3.0, 3.99)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run_id")
-    p.add_argument("--trajectories", type=int, default=None, help="default: every test one")
-    p.add_argument("--tracking-uri", default=None)
-    p.add_argument("--out", type=Path, default=None)
+    p = CommandParser("python docs/scripts/rollout_times.py", __doc__.splitlines()[0])
+    p.add_option("run_id", help="MLflow run of `python -m vdgns.fit`")
+    p.add_option("--trajectories", type=int, default=None, help="default: every test one")
+    add_tracking_argument(p)
+    p.add_option("--out", type=Path, default=None, help="write the numbers as JSON here")
     args = p.parse_args()
-    uri = tracking.resolve_tracking_uri(args.tracking_uri)
+    uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     run = tracking.get_run(uri, args.run_id)
     dm = datamodule_from_run(tracking.run_config(uri, run), None)
     model = tracking.load_model(uri, run)
@@ -68,4 +68,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()
