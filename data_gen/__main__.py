@@ -20,10 +20,13 @@ import sys
 
 from data_gen.config import ConfigError, apply_overrides, available_presets, load_preset
 from data_gen.generate import GenerationError, generate, merge, summary_text
+from vdgns.config import CommandParser
 from vdgns.data.schema import SchemaError
 
 
-def parse_shard(text: str) -> tuple[int, int]:
+def parse_shard(text: str | tuple[int, int] | list[int]) -> tuple[int, int]:
+    if isinstance(text, tuple | list):  # already parsed (jsonargparse checks the value again)
+        text = "/".join(str(v) for v in text)
     try:
         i, n = (int(v) for v in text.split("/"))
     except ValueError:
@@ -33,37 +36,33 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m data_gen",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
+def build_parser() -> CommandParser:
+    p = CommandParser("python -m data_gen", __doc__, raw_description=True)
+    p.add_option(
         "--preset", default="paper", help=f"preset name {available_presets()} or a YAML file"
     )
-    p.add_argument("--out", help="output folder (default: the preset's, e.g. data/paper)")
-    p.add_argument("--seed", type=int, help="base seed (every trajectory derives its own)")
-    p.add_argument("--jobs", type=int, help="local worker processes")
-    p.add_argument(
+    p.add_option("--out", help="output folder (default: the preset's, e.g. data/paper)")
+    p.add_option("--seed", type=int, help="base seed (every trajectory derives its own)")
+    p.add_option("--jobs", type=int, help="local worker processes")
+    p.add_option(
         "--backgrounds", help="folder of background images (default: the 10 shipped photos)"
     )
-    p.add_argument("--shard", type=parse_shard, help="make only shard I of N (then --merge)")
-    p.add_argument("--merge", action="store_true", help="join the parts made by shards")
-    p.add_argument(
+    p.add_option("--shard", type=parse_shard, help="make only shard I of N (then --merge)")
+    p.add_option("--merge", action="store_true", help="join the parts made by shards")
+    p.add_option(
         "--wait",
         action="store_true",
         default=None,
         help="when another generator is writing the same folder, wait for it instead of stopping",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="override any preset value")
+    p.add_option("--quiet", action="store_true", help="no progress bar")
+    p.add_option("overrides", nargs="*", metavar="key=value", help="override any preset value")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         cfg = load_preset(args.preset)
         named = {
             "out": args.out,

@@ -5,14 +5,13 @@ rendering) once per wall-friction coefficient and prints, per friction angle, th
 the sand (x extent at the last frame) and its end speed (mean particle speed over the last
 10 frames, box units per frame, as the GNS sees it)::
 
-    python -m data_gen.friction_study --preset paper --wall-friction 0 0.5 [--paired]
+    python -m data_gen.friction_study --preset paper --wall_friction 0 0.5 [--paired]
 
 The table (Markdown) goes to stdout; ``--json FILE`` also writes the numbers.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
@@ -94,13 +93,15 @@ def trend(results: dict[float, dict[str, np.ndarray]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--wall-friction", type=float, nargs="+", default=[0.0, 0.5])
-    p.add_argument("--split", default="sweep")
-    p.add_argument("--paired", action="store_true", help="the same discs at every angle")
-    p.add_argument("--json", default=None, help="also write the numbers to this JSON file")
-    p.add_argument("overrides", nargs="*", help="preset overrides key=value")
+    from vdgns.config import CommandParser
+
+    p = CommandParser("python -m data_gen.friction_study", __doc__.split("\n\n")[0])
+    p.add_option("--preset", default="paper")
+    p.add_option("--wall_friction", type=float, nargs="+", default=[0.0, 0.5])
+    p.add_option("--split", default="sweep")
+    p.add_option("--paired", action="store_true", help="the same discs at every angle")
+    p.add_option("--json", default=None, help="also write the numbers to this JSON file")
+    p.add_option("overrides", nargs="*", help="preset overrides key=value")
     a = p.parse_args(argv)
     cfg = apply_overrides(load_preset(a.preset), a.overrides)
     mpm.init_taichi(cfg.get("arch", "cpu"))
@@ -121,4 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from vdgns.errors import friendly
+
+    with friendly():
+        main()

@@ -15,7 +15,6 @@ the functions are safe to call from notebooks and headless jobs alike.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from vdgns.config import CommandParser
 from vdgns.data.schema import SchemaError, Trajectory, read_trajectory, validate
 from vdgns.evaluation.plots import save_gif
 
@@ -133,27 +133,25 @@ def write_animation(traj: Trajectory, path: str | Path, fps: int | None = None) 
     return save_gif(frames, path, fps)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m data_gen.preview",
-        description="Plot one trajectory of a vdgns split file: positions above its video.",
+def _parser() -> CommandParser:
+    p = CommandParser(
+        "python -m data_gen.preview",
+        "Plot one trajectory of a vdgns split file: positions above its video.",
     )
-    p.add_argument(
-        "file", type=Path, help="split HDF5 file written by the generator (train.h5 ...)"
-    )
-    p.add_argument("--trajectory", "-k", type=int, required=True, help="trajectory index K")
-    p.add_argument(
+    p.add_option("file", type=Path, help="split HDF5 file written by the generator (train.h5 ...)")
+    p.add_option("--trajectory", "-k", type=int, required=True, help="trajectory index K")
+    p.add_option(
         "--out", type=Path, default=None, help="PNG path (default <stem>_traj<K>.png beside FILE)"
     )
-    p.add_argument("--frames", type=int, default=6, help="number of time columns (default 6)")
-    p.add_argument("--gif", action="store_true", help="also write an animated GIF")
+    p.add_option("--frames", type=int, default=6, help="number of time columns (default 6)")
+    p.add_option("--gif", action="store_true", help="also write an animated GIF")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point; returns the exit status (0 ok, 2 bad input)."""
-    args = _parser().parse_args(argv)
     try:
+        args = _parser().parse_args(argv)
         if args.frames < 1:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         info = validate(args.file)

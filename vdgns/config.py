@@ -114,9 +114,9 @@ class CommandParser:
             flags = {a.dest: a.option_strings[0] for a in self.parser._actions if a.option_strings}
             names = [n.strip() for n in required[1].split(",")]
             message = f"{', '.join(flags.get(n, n) for n in names)} is required"
-        key = re.match(r'Parser key "([^"]+)":\s*(.*)', message, re.S)
+        key = re.match(r'Parser key "([^"]+)"([^:]*):\s*(.*)', message, re.S)
         if key:
-            message = f"--{key[1]}: {key[2]}"
+            message = f"--{key[1]}{key[2]}: {key[3]}"
         message = re.sub(r"<class '(\w+)'>", r"\1", message)
         return " ".join(message.split())
 
