@@ -84,7 +84,7 @@ def read_times(
     return best
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None = None):
     from vdgns.config import CommandParser, add_data_arguments
 
     p = CommandParser("python -m benchmarks.checksums", __doc__, raw_description=True)
@@ -96,7 +96,11 @@ def main(argv: list[str] | None = None) -> None:
     # ``--data DIR``, this command's older spelling of --data.root (a group name in jsonargparse)
     argv = list(sys.argv[1:] if argv is None else argv)
     argv = [re.sub(r"^--data(?==|$)", "--data.root", token) for token in argv]
-    a = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    a = parse_args(argv)
     root = Path(a.data.root)
     if not a.sha256_only:
         fletcher32_cost(a, root)

@@ -102,13 +102,17 @@ def rollout_speed(root: Path, device: str, steps: int = 300) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None):
     from vdgns.config import CommandParser
 
     p = CommandParser("python -m benchmarks.gpu", __doc__, raw_description=True)
     p.add_option("--gpu_steps", type=int, default=300, help="training steps timed on the GPU")
     p.add_option("--cpu_steps", type=int, default=40, help="training steps timed on the CPU")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     if not torch.cuda.is_available():
         print("no CUDA device: run this on a GPU machine (make bench-gpu)")
         return 0

@@ -92,7 +92,7 @@ def trend(results: dict[float, dict[str, np.ndarray]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse_args(argv: list[str] | None = None):
     from vdgns.config import CommandParser
 
     p = CommandParser("python -m data_gen.friction_study", __doc__.split("\n\n")[0])
@@ -102,7 +102,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_option("--paired", action="store_true", help="the same discs at every angle")
     p.add_option("--json", default=None, help="also write the numbers to this JSON file")
     p.add_option("overrides", nargs="*", help="preset overrides key=value")
-    a = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(argv)
     cfg = apply_overrides(load_preset(a.preset), a.overrides)
     mpm.init_taichi(cfg.get("arch", "cpu"))
     results = {}

@@ -77,3 +77,166 @@ def test_a_checkpoint_made_before_the_encoder_options_loads_as_table_2(tmp_path)
     assert loaded.video_encoder.pixel_offset == 0.0
     for k, v in model.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
+
+
+# ------------------------------------------------------------------ the command line of every command
+
+
+def _rollout_times():
+    import importlib.util
+
+    path = CONF.parent / "docs" / "scripts" / "rollout_times.py"
+    spec = importlib.util.spec_from_file_location("rollout_times", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _parsers() -> dict:
+    import benchmarks.checksums
+    import benchmarks.evaluation
+    import benchmarks.gpu
+    import benchmarks.learner
+    import data_gen.friction_study
+    from vdgns import compare, evaluate, probe, resting, simulate
+
+    return {
+        "vdgns.evaluate": evaluate.parse_args,
+        "vdgns.compare": compare.parse_args,
+        "vdgns.simulate": simulate.parse_args,
+        "vdgns.probe": probe.parse_args,
+        "vdgns.resting": resting.parse_args,
+        "benchmarks.evaluation": benchmarks.evaluation.parse_args,
+        "benchmarks.learner": lambda argv: benchmarks.learner.build_parser().parse_args(argv),
+        "benchmarks.checksums": benchmarks.checksums.parse_args,
+        "benchmarks.gpu": benchmarks.gpu.parse_args,
+        "data_gen.friction_study": data_gen.friction_study.parse_args,
+        "docs/scripts/rollout_times.py": _rollout_times().parse_args,
+    }
+
+
+URI = "sqlite:///elsewhere.db"
+#: Per command: the older dashed spellings, the same options in the primary spelling, and the
+#: values they must give (``key.sub`` = ``args.key.sub``).
+SPELLINGS = {
+    "vdgns.evaluate": (
+        ["--run-id", "R", "--tracking-uri", URI, "--data-root", "D", "--limit-test-batches", "3"],
+        ["--run_id", "R", "--mlflow.tracking_uri", URI, "--data.root", "D",
+         "--limit_test_batches", "3"],
+        {"run_id": "R", "mlflow.tracking_uri": URI, "data.root": "D", "limit_test_batches": 3},
+    ),
+    "vdgns.compare": (
+        ["--tracking-uri", URI, "--experiment", "E"],
+        ["--mlflow.tracking_uri", URI, "--mlflow.experiment", "E"],
+        {"mlflow.tracking_uri": URI, "mlflow.experiment": "E"},
+    ),
+    "vdgns.simulate": (
+        ["--run-id", "R", "--test-video", "3", "--test-state", "5", "--data-root", "D",
+         "--no-walls", "--tracking-uri", URI],
+        ["--run_id", "R", "--test_video", "3", "--test_state", "5", "--data.root", "D",
+         "--walls", "false", "--mlflow.tracking_uri", URI],
+        {"run_id": "R", "test_video": 3, "test_state": 5, "walls": False, "data.root": "D"},
+    ),
+    "vdgns.probe": (
+        ["--batch-size", "4", "--eval-every", "7", "--video-frames", "9", "--run-name", "N",
+         "--experiment", "E", "--tracking-uri", URI, "--data-root", "D"],
+        ["--batch_size", "4", "--eval_every", "7", "--video_frames", "9", "--mlflow.run_name",
+         "N", "--mlflow.experiment", "E", "--mlflow.tracking_uri", URI, "--data.root", "D"],
+        {"batch_size": 4, "eval_every": 7, "video_frames": 9, "mlflow.run_name": "N",
+         "mlflow.experiment": "E", "data.root": "D"},
+    ),
+    "vdgns.resting": (
+        ["--run-id", "R", "--data-root", "D", "--tracking-uri", URI],
+        ["--run_id", "R", "--data.root", "D", "--mlflow.tracking_uri", URI],
+        {"run_id": "R", "data.root": "D", "mlflow.tracking_uri": URI},
+    ),
+    "benchmarks.evaluation": (
+        ["--run-id", "R", "--tracking-uri", URI, "--data-root", "D", "--no-floor"],
+        ["--run_id", "R", "--mlflow.tracking_uri", URI, "--data.root", "D", "--no_floor"],
+        {"run_id": "R", "mlflow.tracking_uri": URI, "data.root": "D", "no_floor": True},
+    ),
+    "benchmarks.learner": (
+        ["--root", "D", "--rollout-steps", "5", "--batched-steps", "2", "--rollout-sizes", "1",
+         "8", "--rollout-rounds", "2", "--evaluation-preset", "tiny", "--video-first-layer"],
+        ["--data.root", "D", "--rollout_steps", "5", "--batched_steps", "2", "--rollout_sizes",
+         "1", "8", "--rollout_rounds", "2", "--evaluation_preset", "tiny", "--video_first_layer"],
+        {"data.root": "D", "rollout_steps": 5, "rollout_sizes": [1, 8], "video_first_layer": True},
+    ),
+    "benchmarks.checksums": (
+        ["--data", "D", "--sha256-only"],
+        ["--data.root", "D", "--sha256_only"],
+        {"data.root": "D", "sha256_only": True},
+    ),
+    "benchmarks.gpu": (
+        ["--gpu-steps", "7", "--cpu-steps", "3"],
+        ["--gpu_steps", "7", "--cpu_steps", "3"],
+        {"gpu_steps": 7, "cpu_steps": 3},
+    ),
+    "data_gen.friction_study": (
+        ["--wall-friction", "0", "1", "--paired"],
+        ["--wall_friction", "0", "1", "--paired"],
+        {"wall_friction": [0.0, 1.0], "paired": True},
+    ),
+    "docs/scripts/rollout_times.py": (
+        ["R", "--tracking-uri", URI],
+        ["R", "--mlflow.tracking_uri", URI],
+        {"run_id": "R", "mlflow.tracking_uri": URI},
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("command", list(SPELLINGS))
+def test_every_command_takes_the_primary_and_the_dashed_spelling(command):
+    """One option style (``--run_id``, ``--data.root``, ``--mlflow.tracking_uri``) for every
+    command, and every older dashed spelling still gives the same parsed value."""
+    parse = _parsers()[command]
+    dashed, primary, expected = SPELLINGS[command]
+    old, new = parse(dashed), parse(primary)
+    assert old == new
+    for key, value in expected.items():
+        assert new[key] == value, key
+
+
+def test_bad_options_are_one_line_naming_the_option(tmp_path, capsys):
+    from vdgns import evaluate, simulate
+
+    cases = [
+        (["--run_id", "R", "--data.verify", "maybe"], "--data.verify: expected true or false"),
+        (["--run_id", "R", "--limit_test_batches", "x"], "--limit_test_batches"),
+        (["--run_id", "R", "--data.roots", "D"], r"unknown option --data.roots \(did you mean "),
+        (["--data.root", "D"], "--run_id is required"),
+        (["--run_id", "R", "--preset", "huge"], "--preset: invalid choice: 'huge'"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(UsageError, match=message) as e:
+            evaluate.parse_args(argv)
+        assert "\n" not in str(e.value) and "python -m vdgns.evaluate --help" in str(e.value)
+    with pytest.raises(UsageError, match="--test_state/--test-state: invalid int value: 'x'"):
+        simulate.parse_args(["--run_id", "R", "--test_state", "x"])
+    with pytest.raises(UsageError, match="not allowed with argument --video"):
+        simulate.parse_args(["--run_id", "R", "--video", "v.gif", "--test_video", "1"])
+    (tmp_path / "both.yaml").write_text("video: v.gif\ntest_video: 1\ntest_state: 0\n")
+    with pytest.raises(UsageError, match="--video and --test_video: give one of them"):
+        simulate.parse_args(["--run_id", "R", "--config", str(tmp_path / "both.yaml")])
+    with pytest.raises(UsageError, match="give one of --disc CX CY R and --test_state K"):
+        simulate.parse_args(["--run_id", "R"])
+    # through the command: one line on stderr, exit status 2
+    with pytest.raises(SystemExit) as e:
+        simulate.cli_main(["--run-id", "R", "--disc", "0.5", "0.5"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.startswith("error: argument --disc") and err.count("\n") == 1
+
+
+def test_print_config_writes_a_config_file_the_command_reads_back(tmp_path, capsys):
+    from vdgns import simulate
+
+    argv = ["--run-id", "R", "--test-state", "2", "--data-root", "D", "--seconds", "1.5"]
+    with pytest.raises(SystemExit) as e:
+        simulate.parse_args([*argv, "--print_config"])
+    text = capsys.readouterr().out
+    assert e.value.code == 0
+    assert yaml.safe_load(text)["data"]["root"] == "D" and "mlflow:" in text
+    (tmp_path / "sim.yaml").write_text(text)
+    again = simulate.parse_args(["--config", str(tmp_path / "sim.yaml")])
+    assert again.run_id == "R" and again.test_state == 2 and again.seconds == 1.5
+    assert again.data.root == "D"

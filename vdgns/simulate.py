@@ -598,7 +598,7 @@ def _parser() -> CommandParser:
     v = p.add_mutually_exclusive_group()
     v.add_option("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
     v.add_option("--test_video", type=int, metavar="K", help="the video of test trajectory K")
-    s = p.add_mutually_exclusive_group(required=True)
+    s = p.add_mutually_exclusive_group()
     s.add_option(
         "--disc", type=float, nargs=3, metavar=("CX", "CY", "R"), help="a disc at rest (box units)"
     )
@@ -634,7 +634,14 @@ def _parser() -> CommandParser:
 
 
 def parse_args(argv: list[str] | None = None):
-    return _parser().parse_args(argv)
+    """The options; one video at most and one initial state, also when a ``--config`` file
+    gives them (argparse checks its groups on the command line only)."""
+    args = _parser().parse_args(argv)
+    if args.video is not None and args.test_video is not None:
+        raise SimulationError("--video and --test_video: give one of them")
+    if (args.disc is None) == (args.test_state is None):
+        raise SimulationError("the initial state: give one of --disc CX CY R and --test_state K")
+    return args
 
 
 def choose_video(

@@ -27,13 +27,17 @@ from vdgns.evaluation import studies
 TIMES = (2.0, 3.0, 3.99)
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None):
     p = CommandParser("python docs/scripts/rollout_times.py", __doc__.splitlines()[0])
     p.add_option("run_id", help="MLflow run of `python -m vdgns.fit`")
     p.add_option("--trajectories", type=int, default=None, help="default: every test one")
     add_tracking_argument(p)
     p.add_option("--out", type=Path, default=None, help="write the numbers as JSON here")
-    args = p.parse_args()
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     run = tracking.get_run(uri, args.run_id)
     dm = datamodule_from_run(tracking.run_config(uri, run), None)
