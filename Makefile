@@ -37,14 +37,14 @@ demo: install ## from scratch: tiny data, train VDGNS and baseline briefly, eval
 	$(MAKE) --no-print-directory data PRESET=tiny ARGS=
 	$(BIN)/python -m vdgns.fit --model vdgns --preset tiny --mlflow.experiment vdgns-demo $(ARGS)
 	$(BIN)/python -m vdgns.fit --model baseline --preset tiny --mlflow.experiment vdgns-demo $(ARGS)
-	$(BIN)/python -m vdgns.compare --experiment vdgns-demo
+	$(BIN)/python -m vdgns.compare --mlflow.experiment vdgns-demo
 	@echo; echo "Browse the runs: make ui   (then open http://127.0.0.1:$(PORT), experiment vdgns-demo)"
 
 paper: install ## the full reproduction: paper data, both models with the paper's settings, comparison (long on CPU)
 	$(MAKE) --no-print-directory data PRESET=paper ARGS=
 	$(BIN)/python -m vdgns.fit --model vdgns --preset paper $(ARGS)
 	$(BIN)/python -m vdgns.fit --model baseline --preset paper $(ARGS)
-	$(BIN)/python -m vdgns.compare --experiment vdgns
+	$(BIN)/python -m vdgns.compare --mlflow.experiment vdgns
 	@echo; echo "Browse the runs: make ui   (then open http://127.0.0.1:$(PORT))"
 
 ui: install ## open the MLflow UI on the default store (sqlite:///mlflow.db) at http://127.0.0.1:PORT
