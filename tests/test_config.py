@@ -186,7 +186,7 @@ SPELLINGS = {
 
 
 @pytest.mark.parametrize("command", list(SPELLINGS))
-def test_every_command_takes_the_primary_and_the_dashed_spelling(command):
+def test_every_command_takes_the_primary_and_the_dashed_spelling(command, capsys):
     """One option style (``--run_id``, ``--data.root``, ``--mlflow.tracking_uri``) for every
     command, and every older dashed spelling still gives the same parsed value."""
     parse = _parsers()[command]
@@ -195,6 +195,13 @@ def test_every_command_takes_the_primary_and_the_dashed_spelling(command):
     assert old == new
     for key, value in expected.items():
         assert new[key] == value, key
+    with pytest.raises(SystemExit) as e:
+        parse(["--help"])
+    text = capsys.readouterr().out
+    assert e.value.code == 0
+    for token in primary:  # --help lists every primary spelling
+        if token.startswith("--"):
+            assert token in text, token
 
 
 def test_bad_options_are_one_line_naming_the_option(tmp_path, capsys):

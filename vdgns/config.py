@@ -27,7 +27,24 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 PRESETS = ("paper", "tiny")
 
 
-class CommandParser:
+class _Options:
+    """What :meth:`add_option` adds to: a parser, or a group of its options."""
+
+    def __init__(self, container):
+        self.container = container
+
+    def add_option(self, name: str, *aliases: str, **kwargs):
+        """``name`` (``--run_id``, ``--data.root``), its dashed spelling where a level is one
+        word with underscores (``--run-id``), and ``aliases`` (older spellings); ``kwargs`` as
+        ``argparse``'s ``add_argument``."""
+        names = [name]
+        if name.startswith("--") and "." not in name and "_" in name:
+            names.append(name.replace("_", "-"))
+        names += [a for a in aliases if a not in names]
+        return self.container.add_argument(*names, **kwargs)
+
+
+class CommandParser(_Options):
     """The command line of a command: a :class:`jsonargparse.ArgumentParser` whose options are
     spelled as ``vdgns.fit``'s (``--run_id``, ``--data.root``, ``--mlflow.tracking_uri``), each
     also accepted in its older dashed spelling (``--run-id``, ``--data-root``,
@@ -35,8 +52,8 @@ class CommandParser:
 
     ``config_file=True`` adds ``--config FILE`` (a YAML file of the command's options, as
     LightningCLI reads one) and ``--print_config``; ``raw_description`` keeps the description's
-    line breaks (an examples block). Use :meth:`add_option` for every option so
-    that the dashed alias comes with it.
+    line breaks (an examples block). Use :meth:`add_option` for every option so that the dashed
+    alias comes with it.
     """
 
     def __init__(
@@ -59,6 +76,7 @@ class CommandParser:
                 {"formatter_class": argparse.RawDescriptionHelpFormatter} if raw_description else {}
             ),
         )
+        super().__init__(self.parser)
         if config_file:
             self.parser.add_argument(
                 "--config",
@@ -66,24 +84,9 @@ class CommandParser:
                 help="a YAML file of these options (--print_config writes one)",
             )
 
-    def add_option(self, name: str, *aliases: str, **kwargs):
-        """``name`` (``--run_id``, ``--data.root``), its dashed spelling where a level is one
-        word with underscores (``--run-id``), and ``aliases`` (older spellings); ``kwargs`` as
-        ``argparse``'s ``add_argument``."""
-        names = [name]
-        if name.startswith("--") and "." not in name and "_" in name:
-            names.append(name.replace("_", "-"))
-        names += [a for a in aliases if a not in names]
-        return self.parser.add_argument(*names, **kwargs)
-
-    def add_mutually_exclusive_group(self, required: bool = False) -> CommandParser:
-        """A group of options of which at most one (``required``: exactly one) is given."""
-        group = object.__new__(CommandParser)
-        group.prog, group.parser = (
-            self.prog,
-            self.parser.add_mutually_exclusive_group(required=required),
-        )
-        return group
+    def add_mutually_exclusive_group(self) -> _Options:
+        """A group of options of which at most one is given on the command line."""
+        return _Options(self.parser.add_mutually_exclusive_group())
 
     def parse_args(self, argv: list[str] | None = None):
         """The options of ``argv`` as a nested namespace (``args.data.root``); a bad option is
