@@ -41,6 +41,8 @@ class _Options:
         if name.startswith("--") and "." not in name and "_" in name:
             names.append(name.replace("_", "-"))
         names += [a for a in aliases if a not in names]
+        if "." in name and not {"action", "choices", "metavar"} & set(kwargs):
+            kwargs["metavar"] = name.rsplit(".", 1)[1].upper()  # the last level: FRAME_LAYERS
         return self.container.add_argument(*names, **kwargs)
 
 
