@@ -186,3 +186,49 @@ def test_resume_a_run_of_the_other_model(tiny_data, tmp_path, monkeypatch):
         fit.UsageError, match=f"run {run_id} trained on data set 0123456789abcdef, but .* is "
     ):
         fit.main(["--model", "baseline", *common, "--resume", run_id])
+
+
+def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
+    """A run resumes only as the model it was trained as: another model option (given, or a
+    default changed since) stops with the run's value to pass; a checkpoint that lacks an option
+    added since counts as trained with the option's old value (``OPTIONS_BEFORE``)."""
+    import torch
+
+    from vdgns import fit
+    from vdgns.models.simulator import OPTIONS_BEFORE
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = [
+        *("--preset", "tiny", "--data.root", str(tiny_data), "--mlflow.tracking_uri", uri),
+        *("--checkpoint_dir", str(tmp_path / "ck"), "--evaluate", "false"),
+        *("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2"),
+        *("--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"),
+    ]
+    run_id = fit.main(["--model", "vdgns", *common, "--model.material_supervision", "0.5"])
+    with pytest.raises(
+        fit.UsageError,
+        match=rf"run {run_id} was trained with other model options .*"
+        r"--model.material_supervision 0.0 \(the run's: 0.5\)",
+    ):
+        fit.main(
+            ["--model", "vdgns", *common, "--model.material_supervision", "0", "--resume", run_id]
+        )
+    # a checkpoint made before the option existed: trained without the term
+    old_id = fit.main(["--model", "vdgns", *common, "--model.material_supervision", "0"])
+    (ckpt,) = (tmp_path / "ck").glob(f"*/{old_id}/last.ckpt")
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    del saved["hyper_parameters"]["material_supervision"]
+    torch.save(saved, ckpt)
+    assert OPTIONS_BEFORE["material_supervision"] == 0.0
+    with pytest.raises(fit.UsageError, match=r"material_supervision 0.5 \(the run's: 0.0\)"):
+        fit.main(
+            ["--model", "vdgns", *common, "--model.material_supervision", "0.5", "--resume", old_id]
+        )
+    resumed = fit.main(
+        [
+            *("--model", "vdgns", *common, "--model.material_supervision", "0"),
+            *("--trainer.max_epochs", "2", "--resume", old_id),
+        ]
+    )
+    assert resumed == old_id

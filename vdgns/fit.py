@@ -17,6 +17,7 @@ import json
 import os
 import sys
 import tempfile
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
 from vdgns.config import PRESETS, fit_files
@@ -143,6 +144,32 @@ def _seed_of(seed) -> int:
     return seed if isinstance(seed, int) and not isinstance(seed, bool) else 0
 
 
+def _check_same_model(run_id: str, ckpt_path: Path, model_name: str, model) -> None:
+    """Stop before resuming a run with model options other than those it was trained with
+    (a default changed since, or an option given differently): its checkpoint would not load,
+    or would go on as another model."""
+    import torch
+
+    from vdgns.models.simulator import checkpoint_hparams
+
+    def plain(value):
+        return asdict(value) if is_dataclass(value) else value
+
+    saved = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    trained = checkpoint_hparams(model_name, saved.get("hyper_parameters") or {})
+    differ = [
+        (k, plain(trained[k]), plain(v))
+        for k, v in model.hparams.items()
+        if k in trained and plain(trained[k]) != plain(v)
+    ]
+    if differ:
+        given = ", ".join(f"--model.{k} {now!r} (the run's: {then!r})" for k, then, now in differ)
+        raise UsageError(
+            f"run {run_id} was trained with other model options than this command gives: {given}; "
+            f"pass the run's values to resume it (its config.yaml has them all)"
+        )
+
+
 def main(argv: list[str] | None = None) -> str | None:
     """Train; returns the MLflow run id (None on ranks other than 0)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -206,6 +233,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
                 f"with another --checkpoint_dir?)"
             )
+        _check_same_model(run_id, ckpt_path, model_name, model)
 
     meta = dm.metadata
     seed = cfg.seed_everything

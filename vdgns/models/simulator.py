@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import asdict, dataclass, field
 
 import lightning as L
@@ -440,3 +441,24 @@ class Baseline(Simulator):
 
 
 MODELS: dict[str, type[Simulator]] = {"vdgns": VDGNS, "baseline": Baseline}
+
+#: The value each option added since the first checkpoints had before it existed: a checkpoint
+#: whose hyper-parameters lack one was trained so (whatever today's default is).
+OPTIONS_BEFORE = {
+    "material_balance": 0.0,
+    "phase_balance": False,
+    "encoder_lr": None,
+    "encoding_norm": False,
+    "material_supervision": 0.0,
+}
+
+
+def checkpoint_hparams(kind: str, hparams: dict) -> dict:
+    """The options a ``kind`` checkpoint was trained with, from its saved ``hparams``: those it
+    lacks take :data:`OPTIONS_BEFORE`'s values, its video encoder's missing ones Table 2's."""
+    accepted = inspect.signature(MODELS[kind].__init__).parameters
+    out = {k: v for k, v in OPTIONS_BEFORE.items() if k in accepted and k not in hparams}
+    out.update(hparams)
+    if isinstance(out.get("video_encoder"), dict):
+        out["video_encoder"] = {**asdict(TABLE2), **out["video_encoder"]}
+    return out

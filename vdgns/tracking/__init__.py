@@ -190,7 +190,7 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
     """The model of a Lightning checkpoint of ``vdgns.fit``, checked against the run's tag."""
     import torch
 
-    from vdgns.models.simulator import MODELS
+    from vdgns.models.simulator import MODELS, checkpoint_hparams
 
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -205,14 +205,11 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
             f"{name} is a {kind} checkpoint but run {run_id} is a {tag} run: pass a checkpoint "
             f"of this run, or the run id of that checkpoint"
         )
-    extra = {}
-    encoder = (ckpt.get("hyper_parameters") or {}).get("video_encoder")
-    if isinstance(encoder, dict):  # options added since the checkpoint: the values it had then
-        from dataclasses import asdict
-
-        from vdgns.models.simulator import TABLE2
-
-        extra["video_encoder"] = {**asdict(TABLE2), **encoder}
+    saved = ckpt.get("hyper_parameters") or {}
+    # options added since the checkpoint: the values it was trained with, not today's defaults
+    extra = {k: v for k, v in checkpoint_hparams(kind, saved).items() if k not in saved}
+    if "video_encoder" in saved:
+        extra["video_encoder"] = checkpoint_hparams(kind, saved)["video_encoder"]
     return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False, **extra)
 
 
