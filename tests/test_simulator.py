@@ -162,7 +162,7 @@ def test_material_supervision_trains_p_to_tell_the_material(dm):
     model.eval()
     evaluated, _ = model.model_step(batch)
     assert abs(evaluated.item() - gns.item()) < 1e-5 * gns.item()
-    assert "material_head.weight" not in VDGNS().state_dict()
+    assert "material_head.weight" not in VDGNS(material_supervision=0.0).state_dict()
     with pytest.raises(ValueError, match="material_supervision"):
         VDGNS(material_supervision=-1.0)
 

@@ -17,12 +17,12 @@ model:
     pool: 4                   # 4x4 blocks averaged: 16x16 maps; 1: Table 2's 64x64
     conv_channels: []         # e.g. [16, 32, 32]: 3x3 stride-2 convolutions before the frame MLP
     motion_threshold: 0.02    # pixel change (in [0, 1]) that counts as motion
-  encoder_lr: null            # Adam lr of the video encoder; null: model.lr
+  encoder_lr: 1.0e-3          # Adam lr of the video encoder (the GNS at model.lr); null: model.lr, the paper
   encoding_norm: false        # true: P standardised over the batch's videos before the GNS (BatchNorm, no affine)
   encoding_dim: 4
   loss: normalized            # or raw (the authors')
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
   phase_balance: false        # true (with material_balance): one weight per material within and after the first second
-  material_supervision: 0.0   # weight of a cross-entropy telling the paired video's material from P; 0: the paper
+  material_supervision: 1.0   # weight of a cross-entropy telling the paired video's material from P; 0: the paper
   lr: 1.0e-4
   lr_decay: 0.95

@@ -318,8 +318,9 @@ class VDGNS(Simulator):
 
     Args:
         video_encoder: video encoder sizes (paper Table 2 by default).
-        encoder_lr: Adam learning rate of the video encoder (``None``: ``lr``, as the paper);
-            decayed by ``lr_decay`` like the rest.
+        encoder_lr: Adam learning rate of the video encoder, decayed by ``lr_decay`` like the
+            rest; 1e-3 (10x the GNS's), the rate at which the encoder learns the material when
+            trained on the labels (``vdgns.probe``); ``None``: ``lr`` for all, as the paper.
         encoding_norm: standardise every dimension of P over the batch's videos before the GNS
             sees it (a ``BatchNorm1d`` without scale and shift; running statistics in
             evaluation), so that P cannot shrink to a constant the GNS ignores. ``False``: the
@@ -328,8 +329,9 @@ class VDGNS(Simulator):
         material_supervision: weight of a cross-entropy that asks a linear classifier to tell
             the paired video's material from P, added to the training loss. It uses no label
             the paper's training does not: the class-matched pairing already draws each video
-            by the state's material. 0: the paper, P learned through the GNS loss alone, which
-            asks P for little of the material (docs/results.md).
+            by the state's material. 1.0: P learns to read the material of videos it never saw
+            (docs/results.md); 0: the paper, P learned through the GNS loss alone, which asks P
+            for little of the material.
     """
 
     model_name = "vdgns"
@@ -344,11 +346,11 @@ class VDGNS(Simulator):
         loss: str = "normalized",
         lr: float = 1e-4,
         lr_decay: float = 0.95,
-        encoder_lr: float | None = None,
+        encoder_lr: float | None = 1e-3,
         material_balance: float = 0.0,
         encoding_norm: bool = False,
         phase_balance: bool = False,
-        material_supervision: float = 0.0,
+        material_supervision: float = 1.0,
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
