@@ -57,8 +57,13 @@ def test_fit_end_to_end(model, tiny_data, tmp_path, monkeypatch, capsys):
     assert params["model.gns.latent_size"] == "48" and params["data.batch_size"] == "8"
     assert params["model.lr"] == "0.0001" and params["data.pairing"] == "other"
     metrics = run.data.metrics
-    for key in ("train/loss", "val/loss", "val/one_step_mse", "lr-Adam"):
+    for key in ("train/loss", "val/loss", "val/one_step_mse"):
         assert key in metrics, key
+    if model == "vdgns":  # the encoder in a group of its own at encoder_lr (conf/model/vdgns.yaml)
+        assert metrics["lr-Adam/gns"] == 1e-4 and metrics["lr-Adam/video_encoder"] == 1e-3
+        assert "train/material_ce" in metrics
+    else:
+        assert "lr-Adam" in metrics
     assert any(k.startswith("val/one_step_mse/") for k in metrics)
     arts = {a.path for a in client.list_artifacts(run_id)}
     assert {"config.yaml", "metadata.json", "checkpoints"} <= arts
