@@ -225,7 +225,9 @@ def test_prints_the_material_the_video_is_nearest_to(runs, tmp_path, capsys):
     shown = dict(kv.split() for kv in line.group(2).split(", "))
     assert list(shown) == list(expect["distance"])  # nearest first, every material
     probs = re.search(r"linear probe on those videos' P: (.*?);", text).group(1)
-    assert sum(float(kv.split()[1]) for kv in probs.split(", ")) == pytest.approx(1, abs=0.01)
+    shown = dict(kv.split() for kv in probs.split(", "))  # every material, as rounded
+    assert shown == {m: f"{p:.2f}" for m, p in sim.nearest["probability"].items()}
+    assert sum(sim.nearest["probability"].values()) == pytest.approx(1, abs=1e-6)
     # this tiny run was not evaluated with EncodingProbe: the print says how to measure it
     assert "how often it is right is not measured" in text
     with h5py.File(tmp_path / "near.h5", "r") as f:
