@@ -123,6 +123,8 @@ def test_velocity_noise_scaled_per_material(dm, kind):
         tol = 1e-3 * float(full.abs().max())
         torch.testing.assert_close(scaled[sel], factor * full[sel], atol=tol, rtol=0)
     assert NoiseConfig(velocity_scale={"snow": 0.5}).scaled(0.1).velocity_scale == {"snow": 0.5}
+    with pytest.raises(ValueError, match="needs each state's material"):
+        build_graph(w, b, dm.stats, raw["target"], NoiseConfig(velocity_scale={"sand": 0.1}))
     with pytest.raises(ValueError, match="velocity_scale.*materials"):
         NoiseConfig(velocity_scale={"gravel": 0.5})
     with pytest.raises(ValueError, match="velocity_scale"):

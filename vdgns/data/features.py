@@ -108,12 +108,15 @@ class NoiseConfig:
                     f"{MATERIALS} and factors >= 0, e.g. {{sand: 0.1}}"
                 )
 
-    def velocity_factor(self, material: Tensor | None) -> Tensor | float:
-        """The velocity-noise factor of each state of class index ``material`` (S,), or 1."""
-        if not self.velocity_scale or material is None:
+    def velocity_factor(self, material: Tensor | None, batch: Tensor) -> Tensor | float:
+        """(N, 1, 1) velocity-noise factor of each particle, from the class index ``material``
+        (S,) of its state ``batch`` (N,); 1.0 without ``velocity_scale``."""
+        if not self.velocity_scale:
             return 1.0
+        if material is None:
+            raise ValueError("noise.velocity_scale needs each state's material: pass material=")
         table = [float(self.velocity_scale.get(name, 1.0)) for name in MATERIALS]
-        return torch.tensor(table, device=material.device)[material]
+        return torch.tensor(table, device=material.device)[material][batch, None, None]
 
     def scaled(self, fraction: float) -> NoiseConfig:
         """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
@@ -203,10 +206,7 @@ def build_graph(
     def randn_like(x: Tensor) -> Tensor:
         return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
-    factor = 1.0
-    if noise is not None and noise.velocity_scale:
-        factor = noise.velocity_factor(material)
-        factor = factor[batch].to(window.dtype)[:, None, None] if torch.is_tensor(factor) else 1.0
+    factor = 1.0 if noise is None else noise.velocity_factor(material, batch)
     if noise is not None and noise.kind == "random_walk":
         walk = random_walk_noise(window, noise.random_walk_std * factor, randn_like)
         window = window + walk
