@@ -207,9 +207,8 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
         )
     saved = ckpt.get("hyper_parameters") or {}
     # options added since the checkpoint: the values it was trained with, not today's defaults
-    extra = {k: v for k, v in checkpoint_hparams(kind, saved).items() if k not in saved}
-    if "video_encoder" in saved:
-        extra["video_encoder"] = checkpoint_hparams(kind, saved)["video_encoder"]
+    trained = checkpoint_hparams(kind, saved)
+    extra = {k: v for k, v in trained.items() if k not in saved or k == "video_encoder"}
     return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False, **extra)
 
 
