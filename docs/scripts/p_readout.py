@@ -45,7 +45,10 @@ def main(argv: list[str] | None = None) -> None:
     videos = test.draw_videos(states, np.random.default_rng(0))
     mat = test.material_index[states // len(test.frames)]
     class_mean = torch.stack(
-        [p_train[torch.from_numpy(train.material_index == k)].mean(0) for k in range(4)]
+        [
+            p_train[torch.from_numpy(train.material_index == k)].mean(0)
+            for k in range(len(MATERIALS))
+        ]
     )
     with torch.no_grad():
         as_read = studies._state_mse(model, dm, test, states, videos, p_test)

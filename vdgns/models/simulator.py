@@ -194,7 +194,7 @@ class Simulator(L.LightningModule):
     def setup(self, stage: str) -> None:
         dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if dm is not None and not bool(self.stats_ready):
-            if self.hparams.get("phase_balance", False):
+            if self.option("phase_balance"):
                 first = dm.hparams.first_frame + dm.hparams.history
                 scale, count = dm.material_target_scale(split_frame=first)
                 w = material_weights(scale.flatten(), count.flatten(), self.material_balance)
@@ -210,10 +210,14 @@ class Simulator(L.LightningModule):
                 f"model.history={self.hparams.history} but data.history={dm.hparams.history}: set both to the same C"
             )
 
+    def option(self, name: str):
+        """The option ``name`` this model was made with; for a model pickled before the option
+        existed, the value it had then (:data:`OPTIONS_BEFORE`)."""
+        return self.hparams.get(name, OPTIONS_BEFORE[name])
+
     @property
     def material_balance(self) -> float:
-        """``material_balance`` (0 for a model pickled before the option existed)."""
-        return float(self.hparams.get("material_balance", 0.0))
+        return float(self.option("material_balance"))
 
     # ------------------------------------------------------------------ the model
     def physical_encoding(self, batch) -> Tensor:
@@ -252,7 +256,7 @@ class Simulator(L.LightningModule):
     def state_weight(self, batch) -> Tensor:
         """(S,) loss weight of every state of the batch (``material_balance``)."""
         w = self.material_weight[batch.material]
-        if self.hparams.get("phase_balance", False):
+        if self.option("phase_balance"):
             early = batch.frame.to(w.device) < self.phase_frame
             w = torch.where(early, self.first_second_weight[batch.material], w)
         return w
@@ -388,7 +392,7 @@ class VDGNS(Simulator):
     def encode_video(self, video: Tensor, lengths: Tensor | None = None) -> Tensor:
         """(B, P) physical encodings of (B, F, 64, 64, 3) uint8 videos."""
         p = self.video_encoder(video, lengths=lengths)
-        if self.hparams.get("encoding_norm", False):
+        if self.option("encoding_norm"):
             norm = self.encoding_norm
             if self.training and p.shape[0] > 1:
                 return norm(p)
@@ -405,7 +409,7 @@ class VDGNS(Simulator):
         """In training, ``material_supervision`` x the cross-entropy of a linear classifier of the
         paired video's material from P (logged as ``train/material_ce``); ``val/loss`` and the
         checkpoint choice stay the GNS loss alone."""
-        weight = self.hparams.get("material_supervision", 0.0)
+        weight = self.option("material_supervision")
         if not weight or not self.training:
             return 0.0
         ce = F.cross_entropy(self.material_head(encoding), batch.video_material)
