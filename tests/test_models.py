@@ -600,6 +600,40 @@ def test_motion_inputs_drop_the_appearance() -> None:
     assert torch.equal(motion._frame_features(still, torch.float32), torch.zeros(12, 1, 16, 16))
 
 
+def test_motion_maps_equal_the_reference(dm) -> None:
+    """:func:`motion_maps` gives the maps of ``|x_t - x_{t-1}|.amax(channels) > threshold``
+    exactly: on real training videos of the tiny data set (appearance re-rendered), a random
+    video with still parts, as uint8 and as float, pooled or not; a single frame has no motion."""
+    from tests.conftest import batches
+    from vdgns.models.video import motion_maps
+
+    def reference(video: torch.Tensor, threshold: float, pool: int) -> torch.Tensor:
+        x = video.to(torch.int16) if video.dtype == torch.uint8 else video
+        limit = threshold * 255.0 if video.dtype == torch.uint8 else threshold
+        change = (x[:, 1:] - x[:, :-1]).abs().amax(-1) > limit
+        maps = torch.cat([torch.zeros_like(change[:, :1]), change], dim=1).float()
+        return nn.functional.avg_pool2d(maps.flatten(0, 1)[:, None], pool).view(
+            *maps.shape[:2], 64 // pool, 64 // pool
+        )
+
+    real = batches(dm, dm.train_dataloader(), 1)[0]["video"]
+    g = torch.Generator().manual_seed(0)
+    noisy = torch.randint(0, 256, (2, 6, 64, 64, 3), dtype=torch.uint8, generator=g)
+    noisy[:, :, :32] = 7  # a still half
+    noisy[:, 2:4, 32:40] = noisy[:, 1:2, 32:40] + 5  # changes at the threshold (5 of 5.1)
+    for video in (real, noisy, real.float() / 255.0):
+        for threshold, pool in ((0.02, 1), (0.02, 4), (0.1, 2), (0.02, 16)):
+            maps = motion_maps(video, threshold, pool)
+            assert maps.dtype == torch.float32 and maps.shape == (
+                *video.shape[:2],
+                64 // pool,
+                64 // pool,
+            )
+            assert torch.equal(maps, reference(video, threshold, pool))
+    assert torch.equal(motion_maps(noisy[:, :1], 0.02, 4), torch.zeros(2, 1, 16, 16))
+    assert 0 < motion_maps(real, 0.02).mean() < 0.2  # the real videos move, a little
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [

@@ -15,6 +15,7 @@ convolutions (ReLU) before the frame MLP.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -23,11 +24,45 @@ from torch import Tensor, nn
 from vdgns.models.mlp import MLP
 from vdgns.models.video_sparse import first_layer
 
-__all__ = ["INPUTS", "VideoEncoder"]
+__all__ = ["INPUTS", "VideoEncoder", "motion_maps"]
 
 #: What the frame encoder is fed: the frames, their differences, both as channels, or motion
 #: maps (one channel: where the frame changed since the previous one).
 INPUTS = ("frames", "differences", "both", "motion")
+
+
+def motion_maps(
+    video: Tensor, threshold: float, pool: int = 1, dtype: torch.dtype = torch.float32
+) -> Tensor:
+    """``(B, F, H / pool, W / pool)`` motion maps of ``(B, F, H, W, C)`` videos: the share of
+    each ``pool x pool`` pixel block where any colour channel changed by more than ``threshold``
+    (in [0, 1] pixel units; ``threshold * 255`` for uint8) since the previous frame; 0 at the
+    first frame. With ``pool = 1`` the binary maps themselves.
+
+    Equal to ``avg_pool2d`` of ``(x[:, 1:] - x[:, :-1]).abs().amax(-1) > threshold`` (a block's
+    sum is an exact small integer either way; ``tests/test_models.py``), in fewer passes over the video: a uint8 ``|a - b|`` is ``max(a, b) - min(a, b)`` over each
+    video's frames as flat byte rows (no int16 copy), the channels fold by an elementwise
+    maximum, the comparison is against an integer (``d > t`` is ``d > floor(t)`` for integer
+    ``d``) and the blocks are summed as bytes before anything becomes float.
+    """
+    batch, frames, height, width, channels = video.shape
+    flat = video.reshape(batch, frames, -1)
+    a, b = flat[:, 1:], flat[:, :-1]
+    if video.dtype == torch.uint8:
+        change = torch.maximum(a, b).sub_(torch.minimum(a, b))
+        threshold = math.floor(threshold * 255.0)
+    else:
+        change = (a - b).abs_()
+    change = change.view(batch, frames - 1, height * width, channels)
+    largest = change[..., 0]
+    for c in range(1, channels):
+        largest = torch.maximum(largest, change[..., c])
+    h, w = height // pool, width // pool
+    moved = (largest > threshold).view(batch * (frames - 1), h, pool, w, pool)
+    counts = moved.sum((2, 4), dtype=torch.uint8 if pool * pool < 256 else torch.int32)
+    maps = video.new_zeros((batch, frames, h, w), dtype=dtype)
+    maps[:, 1:] = counts.view(batch, frames - 1, h, w)
+    return maps / (pool * pool) if pool > 1 else maps
 
 
 class VideoEncoder(nn.Module):
@@ -190,14 +225,9 @@ class VideoEncoder(nn.Module):
     def _frame_features(self, video: Tensor, dtype: torch.dtype) -> Tensor:
         """``(B * F, C', H', W')`` input of the frame MLP: frames, differences and/or motion
         maps, pooled, through the convolutions."""
-        if self.inputs == "motion":  # 1 where any channel changed by more than the threshold
-            x, limit = video, self.motion_threshold
-            if video.dtype == torch.uint8:  # integer differences: no float copy of the video
-                x, limit = video.to(torch.int16), self.motion_threshold * 255.0
-            change = (x[:, 1:] - x[:, :-1]).abs().amax(-1) > limit  # (B, F - 1, H, W)
-            moved = torch.cat([torch.zeros_like(change[:, :1]), change], dim=1).to(dtype)
-            x = moved.flatten(0, 1)[:, None]  # (B * F, 1, H, W)
-            return self.conv(nn.functional.avg_pool2d(x, self.pool) if self.pool > 1 else x)
+        if self.inputs == "motion":
+            maps = motion_maps(video, self.motion_threshold, self.pool, dtype)
+            return self.conv(maps.flatten(0, 1)[:, None])  # (B * F, 1, H / pool, W / pool)
         x = video.to(dtype)
         if video.dtype == torch.uint8:
             x = x / 255.0
