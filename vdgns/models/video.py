@@ -39,11 +39,12 @@ def motion_maps(
     (in [0, 1] pixel units; ``threshold * 255`` for uint8) since the previous frame; 0 at the
     first frame. With ``pool = 1`` the binary maps themselves.
 
-    Equal to ``avg_pool2d`` of ``(x[:, 1:] - x[:, :-1]).abs().amax(-1) > threshold`` (a block's
-    sum is an exact small integer either way; ``tests/test_models.py``), in fewer passes over the video: a uint8 ``|a - b|`` is ``max(a, b) - min(a, b)`` over each
-    video's frames as flat byte rows (no int16 copy), the channels fold by an elementwise
-    maximum, the comparison is against an integer (``d > t`` is ``d > floor(t)`` for integer
-    ``d``) and the blocks are summed as bytes before anything becomes float.
+    Equal to ``avg_pool2d`` of ``(x[:, 1:] - x[:, :-1]).abs().amax(-1) > threshold`` (a
+    block's sum is an exact small integer either way; ``tests/test_models.py``), in fewer passes
+    over the video: a uint8 ``|a - b|`` is ``max(a, b) - min(a, b)`` over each video's frames as
+    flat byte rows (no int16 copy), the channels fold by an elementwise maximum, the comparison
+    is against an integer (``d > t`` is ``d > floor(t)`` for integer ``d``) and the blocks are
+    summed as bytes before anything becomes float.
     """
     batch, frames, height, width, channels = video.shape
     flat = video.reshape(batch, frames, -1)
