@@ -530,8 +530,10 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
     :func:`vdgns.models.video_sparse.first_layer` with the dense and with the sparse products
     on the real batches' videos: forward + backward (and forward alone) of the layer with the
     weights of a fresh VDGNS, the density of the frame differences, and the compute step of
-    VDGNS (Table 2 encoder) with each product beside the baseline's step. Dense, sparse and
-    baseline run interleaved batch by batch, so all three see the same machine load.
+    VDGNS (Table 2 encoder) with each product beside the baseline's step, and the step of the
+    default VDGNS (motion maps pooled 4x4, the material term) with the time of its motion maps
+    (:func:`vdgns.models.video.motion_maps` beside the one-line formula it replaced). The steps
+    run interleaved batch by batch, so all of them see the same machine load.
     """
     from vdgns.models.simulator import TABLE2, VDGNS, Baseline
     from vdgns.models.video_sparse import SPARSE_MAX_DENSITY, first_layer, plan_frames
@@ -539,7 +541,7 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
     videos = [r["video"].reshape(*r["video"].shape[:2], -1) for r in raws]
     plans = [plan_frames(v) for v in videos]
     torch.manual_seed(0)
-    models = {"vdgns": VDGNS(video_encoder=TABLE2), "baseline": Baseline()}
+    models = {"vdgns": VDGNS(video_encoder=TABLE2), "baseline": Baseline(), "default": VDGNS()}
     for m in models.values():
         m.set_stats(dm.stats)
     opts = {k: make_optimizer(m) for k, m in models.items()}
@@ -577,11 +579,13 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
                     layer(v, sparse, backward)
                     times[key + suffix].append(time.perf_counter() - t0)
     batches = [dm.make_batch(r, dm.noise) for r in raws]
-    steps: dict[str, list[float]] = {k: [] for k in ("vdgns_dense", "vdgns_sparse", "baseline")}
+    keys = ("vdgns_dense", "vdgns_sparse", "baseline", "vdgns_default")
+    steps: dict[str, list[float]] = {k: [] for k in keys}
     runs = (
         ("vdgns_dense", "vdgns", False),
         ("vdgns_sparse", "vdgns", None),
         ("baseline", "baseline", None),
+        ("vdgns_default", "default", None),
     )
     for b in batches[:2]:
         for _, name, sparse in runs:
@@ -595,6 +599,7 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
                 compute_step(models[name], opts[name], b)
                 steps[key].append(time.perf_counter() - t0)
     enc._sparse_first_layer = None
+    motion = motion_map_times(models["default"].video_encoder, [r["video"] for r in raws], rounds)
     density = [p.density for p in plans]
     out = {
         "batch_videos": int(videos[0].shape[0]),
@@ -611,7 +616,38 @@ def bench_video_first_layer(dm, raws: list[dict], rounds: int) -> dict:
     out["speedup"] = out["dense_s"] / out["sparse_s"]
     out["step_ratio_dense"] = out["step_vdgns_dense_s"] / out["step_baseline_s"]
     out["step_ratio_sparse"] = out["step_vdgns_sparse_s"] / out["step_baseline_s"]
+    out["step_ratio_default"] = out["step_vdgns_default_s"] / out["step_baseline_s"]
+    out.update(motion)
     return out
+
+
+def motion_map_times(encoder, videos: list[torch.Tensor], rounds: int) -> dict:
+    """Median seconds per batch of the default encoder's motion maps, pooled:
+    :func:`~vdgns.models.video.motion_maps` and the formula it replaced (int16 differences,
+    ``amax`` over the channels, ``avg_pool2d``), interleaved; they must agree exactly."""
+    from vdgns.models.video import motion_maps
+
+    def reference(video: torch.Tensor) -> torch.Tensor:
+        x = video.to(torch.int16)
+        change = (x[:, 1:] - x[:, :-1]).abs().amax(-1) > encoder.motion_threshold * 255.0
+        maps = torch.cat([torch.zeros_like(change[:, :1]), change], dim=1).float()
+        return torch.nn.functional.avg_pool2d(maps.flatten(0, 1)[:, None], encoder.pool)
+
+    def fast(video: torch.Tensor) -> torch.Tensor:
+        return motion_maps(video, encoder.motion_threshold, encoder.pool).flatten(0, 1)[:, None]
+
+    for v in videos:
+        if not torch.equal(fast(v), reference(v)):
+            raise AssertionError("motion_maps differs from the reference formula")
+    times: dict[str, list[float]] = {"fast": [], "reference": []}
+    for _ in range(rounds):
+        for v in videos:
+            for key, fn in (("fast", fast), ("reference", reference)):
+                t0 = time.perf_counter()
+                fn(v)
+                times[key].append(time.perf_counter() - t0)
+    out = {f"motion_maps_{k}_s": float(np.median(v)) for k, v in times.items()}
+    return {**out, "motion_pool": int(encoder.pool)}
 
 
 def format_video_first_layer(v: dict) -> list[str]:
@@ -630,6 +666,11 @@ def format_video_first_layer(v: dict) -> list[str]:
         f"    compute step: VDGNS dense {1e3 * v['step_vdgns_dense_s']:.1f} ms, VDGNS sparse "
         f"{1e3 * v['step_vdgns_sparse_s']:.1f} ms, baseline {1e3 * v['step_baseline_s']:.1f} ms; "
         f"VDGNS/baseline {v['step_ratio_dense']:.2f}x dense, {v['step_ratio_sparse']:.2f}x sparse",
+        f"    the default VDGNS (motion maps pooled "
+        f"{v['motion_pool']}x{v['motion_pool']}, material term): compute step "
+        f"{1e3 * v['step_vdgns_default_s']:.1f} ms, {v['step_ratio_default']:.2f}x the baseline; "
+        f"its motion maps {1e3 * v['motion_maps_fast_s']:.1f} ms per batch (the formula they "
+        f"replaced: {1e3 * v['motion_maps_reference_s']:.1f} ms)",
     ]
 
 
