@@ -131,6 +131,45 @@ def test_velocity_noise_scaled_per_material(dm, kind):
         NoiseConfig(velocity_scale={"sand": -1.0})
 
 
+def test_target_corrected_per_material(dm):
+    """``correct_target: [sand, snow]``: those materials' targets are corrected (the integrated
+    step is the true one), the others' stay clean; the same noise draw as ``true``; a list
+    outside the materials, empty, or with the random walk is refused."""
+    ds = dm.dataset("train")
+    first = [int(np.flatnonzero(ds.material_index == k)[0]) for k in range(len(schema.MATERIALS))]
+    raw = collate([ds[k * len(ds.frames) * ds.n_traj] for k in first])  # one state per material
+    w, b, material, target = raw["window"], raw["batch"], raw["material"], raw["target"]
+    true_step = (w[:, -1] - w[:, -2]) + target
+
+    def graph(correct):
+        noise = NoiseConfig(kind="gaussian", correct_target=correct)
+        return build_graph(
+            w, b, dm.stats, target, noise, torch.Generator().manual_seed(0), material
+        )
+
+    some, every = graph(["sand", "snow"]), graph(True)
+    assert torch.equal(some.velocity, every.velocity)  # the same noisy inputs
+    nxt, _ = semi_implicit_euler(some.position, some.velocity, some.target)
+    particle_material = material[b]
+    for k, name in enumerate(schema.MATERIALS):
+        sel = particle_material == k
+        if name in ("sand", "snow"):
+            torch.testing.assert_close(
+                (nxt - some.position)[sel], true_step[sel], atol=1e-6, rtol=0
+            )
+            assert torch.equal(some.target[sel], every.target[sel])
+        else:
+            assert torch.equal(some.target[sel], target[sel])
+    with pytest.raises(ValueError, match="needs each state's material"):
+        build_graph(w, b, dm.stats, target, NoiseConfig(correct_target=["sand"]))
+    for bad in (["gravel"], []):
+        with pytest.raises(ValueError, match="correct_target"):
+            NoiseConfig(correct_target=bad)
+    with pytest.raises(ValueError, match="gaussian"):
+        NoiseConfig(kind="random_walk", correct_target=["sand"])
+    assert NoiseConfig(correct_target=["sand"]).scaled(0.5).correct_target == ["sand"]
+
+
 def test_normalisation(dm):
     stats = dm.stats
     a = torch.randn(100, 2) * 1e-3

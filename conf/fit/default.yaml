@@ -77,7 +77,7 @@ data:
     edge_std: 0.05
     velocity_std: 0.002
     wall_std: 0.0
-    correct_target: false     # the paper's clean targets; true: corrected for the velocity noise
+    correct_target: false     # the paper's clean targets; true: corrected for the velocity noise; [sand, snow]: those materials only
     velocity_scale: null      # per material, a factor on the velocity noise, e.g. {sand: 0.1, snow: 0.1}
   appearance:                 # how training videos look (vdgns/data/appearance.py)
     kind: random              # re-rendered at every draw: random colour, opacity, background; `stored`: the paper's

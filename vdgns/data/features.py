@@ -81,7 +81,8 @@ class NoiseConfig:
     ``correct_target`` (gaussian only): the target is corrected for the noise of the newest input
     velocity, a_t - n_t, so that the predicted step restores the true velocity x_{t+1} - x_t
     (the random walk's correction applied to the paper's noise); off, as the paper: clean targets,
-    which teach the model to ignore velocities smaller than the noise.
+    which teach the model to ignore velocities smaller than the noise. ``true`` corrects every
+    particle's target, a list of materials (e.g. ``[sand, snow]``) only those materials'.
 
     ``velocity_scale``: per material, a factor on the velocity noise (``velocity_std`` and
     ``random_walk_std``) of that material's particles, e.g. ``{sand: 0.1, snow: 0.1}``; materials
@@ -93,7 +94,7 @@ class NoiseConfig:
     velocity_std: float = 0.002
     wall_std: float = 0.0
     random_walk_std: float = 6.7e-4
-    correct_target: bool = False
+    correct_target: bool | list[str] = False
     velocity_scale: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
@@ -107,6 +108,15 @@ class NoiseConfig:
                     f"noise.velocity_scale={self.velocity_scale!r}: keys must be materials "
                     f"{MATERIALS} and factors >= 0, e.g. {{sand: 0.1}}"
                 )
+        if not isinstance(self.correct_target, bool) and (
+            self.kind != "gaussian"
+            or not set(self.correct_target) <= set(MATERIALS)
+            or not self.correct_target
+        ):
+            raise ValueError(
+                f"noise.correct_target={self.correct_target!r}: true, false or a non-empty list "
+                f"of materials {MATERIALS} (gaussian noise only), e.g. [sand, snow]"
+            )
 
     def velocity_factor(self, material: Tensor | None, batch: Tensor) -> Tensor | float:
         """(N, 1, 1) velocity-noise factor of each particle, from the class index ``material``
@@ -117,6 +127,17 @@ class NoiseConfig:
             raise ValueError("noise.velocity_scale needs each state's material: pass material=")
         table = [float(self.velocity_scale.get(name, 1.0)) for name in MATERIALS]
         return torch.tensor(table, device=material.device)[material][batch, None, None]
+
+    def corrected(self, material: Tensor | None, batch: Tensor) -> Tensor | float:
+        """(N, 1) 1 where a particle's target is corrected for its velocity noise, else 0, from
+        the class index ``material`` (S,) of its state ``batch`` (N,); a float for every
+        particle alike (``correct_target`` true or false)."""
+        if isinstance(self.correct_target, bool):
+            return float(self.correct_target)
+        if material is None:
+            raise ValueError("noise.correct_target by material needs each state's material")
+        table = [float(name in self.correct_target) for name in MATERIALS]
+        return torch.tensor(table, device=material.device)[material][batch, None]
 
     def scaled(self, fraction: float) -> NoiseConfig:
         """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
@@ -217,7 +238,7 @@ def build_graph(
         vel_noise = randn_like(vel) * (noise.velocity_std * factor)
         vel = vel + vel_noise
         if noise.correct_target and target is not None:  # v_t + n_t + a_t - n_t = v_{t+1}
-            target = target - vel_noise[:, 0]
+            target = target - vel_noise[:, 0] * noise.corrected(material, batch)
     pos = window[:, -1].contiguous()
     wall = wall_distances(pos, stats.bounds, stats.radius)
     if noise is not None and noise.kind == "gaussian" and noise.wall_std > 0:
