@@ -126,7 +126,7 @@ class NoiseConfig:
         if material is None:
             raise ValueError("noise.velocity_scale needs each state's material: pass material=")
         table = [float(self.velocity_scale.get(name, 1.0)) for name in MATERIALS]
-        return torch.tensor(table, device=material.device)[material][batch, None, None]
+        return _per_particle(table, material, batch)[:, None, None]
 
     def corrected(self, material: Tensor | None, batch: Tensor) -> Tensor | float:
         """(N, 1) 1 where a particle's target is corrected for its velocity noise, else 0, from
@@ -137,7 +137,7 @@ class NoiseConfig:
         if material is None:
             raise ValueError("noise.correct_target by material needs each state's material")
         table = [float(name in self.correct_target) for name in MATERIALS]
-        return torch.tensor(table, device=material.device)[material][batch, None]
+        return _per_particle(table, material, batch)[:, None]
 
     def scaled(self, fraction: float) -> NoiseConfig:
         """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
@@ -150,6 +150,12 @@ class NoiseConfig:
             self.correct_target,
             self.velocity_scale,
         )
+
+
+def _per_particle(table: list[float], material: Tensor, batch: Tensor) -> Tensor:
+    """(N,) ``table[m]`` of each particle's material m: the class index ``material`` (S,) of
+    its state ``batch`` (N,)."""
+    return torch.tensor(table, device=material.device)[material][batch]
 
 
 @dataclass
