@@ -53,6 +53,32 @@ def test_the_code_defaults_are_the_trained_models():
     assert {k: getattr(TABLE2, k) for k in exact["video_encoder"]} == exact["video_encoder"]
 
 
+@pytest.mark.parametrize("model", ["baseline", "vdgns"])
+def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypatch):
+    """``--config conf/rollout_recipe.yaml`` on top of the defaults: the four changes it names,
+    every other noise option and the model's own defaults (VDGNS's material term) as before."""
+    from vdgns.fit import build_cli
+
+    monkeypatch.setattr("sys.argv", ["vdgns.fit"])
+
+    def built(*extra: str):
+        cli = build_cli(model, "tiny", ["--data.root", str(tiny_data), *extra])
+        return cli.datamodule, cli.model.hparams
+
+    (dm, hp), (dm0, hp0) = built("--config", str(CONF / "rollout_recipe.yaml")), built()
+    assert dm.hparams.train_first_frame == 0 and dm0.hparams.train_first_frame is None
+    assert (dm.noise.velocity_std, dm.noise.correct_target) == (2e-4, True)
+    assert (dm0.noise.velocity_std, dm0.noise.correct_target) == (2e-3, False)
+    changed = {"velocity_std", "correct_target"}
+    assert {k: v for k, v in asdict(dm.noise).items() if k not in changed} == {
+        k: v for k, v in asdict(dm0.noise).items() if k not in changed
+    }
+    assert (hp.material_balance, hp.phase_balance) == (1.0, True)
+    assert (hp0.material_balance, hp0.phase_balance) == (0.0, False)
+    rest = {k: v for k, v in hp.items() if k not in ("material_balance", "phase_balance")}
+    assert rest == {k: v for k, v in hp0.items() if k not in ("material_balance", "phase_balance")}
+
+
 def test_a_checkpoint_made_before_the_encoder_options_loads_as_table_2(tmp_path):
     """A Lightning checkpoint whose hparams lack the encoder options added since (inputs, pool,
     pixel_offset) was a Table 2 model: it loads as one, not with today's defaults."""
