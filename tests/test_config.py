@@ -73,10 +73,12 @@ def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypa
     assert {k: v for k, v in asdict(dm.noise).items() if k not in changed} == {
         k: v for k, v in asdict(dm0.noise).items() if k not in changed
     }
-    assert (hp.material_balance, hp.phase_balance) == (1.0, True)
-    assert (hp0.material_balance, hp0.phase_balance) == (0.0, False)
-    rest = {k: v for k, v in hp.items() if k not in ("material_balance", "phase_balance")}
-    assert rest == {k: v for k, v in hp0.items() if k not in ("material_balance", "phase_balance")}
+    weights = ("material_balance", "phase_balance")
+    assert tuple(hp[k] for k in weights) == (1.0, True)
+    assert tuple(hp0[k] for k in weights) == (0.0, False)
+    assert {k: v for k, v in hp.items() if k not in weights} == {
+        k: v for k, v in hp0.items() if k not in weights
+    }
 
 
 def test_a_checkpoint_made_before_the_encoder_options_loads_as_table_2(tmp_path):
