@@ -312,6 +312,7 @@ def test_inference_in_runs_equals_reference(kwargs: dict) -> None:
     torch.manual_seed(5)
     model = GNS(**kwargs)
     model.sparse = True  # the CSR products, which the run path needs, on a small graph
+    model.kernel = False  # the compiled kernel would take the paper's configuration
     x, edge_index, edge_attr = _sorted_graph()
     plan = edge_plan(edge_index, len(x), torch.float32, sparse=True)
     runs = plan.runs(16)

@@ -167,9 +167,10 @@ def _test_windows(dm) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def test_rollout_in_runs_equals_the_reference_layers(baseline, dm):
-    """Every tiny test trajectory in one rollout (~39 k edges per step: the run path, five runs
-    of RUN_EDGES edges, its buffer kept between steps) gives the positions of the whole-tensor
-    fast path and of the reference layers (GNS.fast False), to float tolerance."""
+    """Every tiny test trajectory in one rollout (~39 k edges per step) gives the same positions
+    through the compiled edge kernel (where it builds), the run path (five runs of RUN_EDGES
+    edges, its buffer kept between steps), the whole-tensor fast path and the reference layers
+    (GNS.fast False), to float tolerance."""
     window, batch = _test_windows(dm)
     graph = build_graph(window, batch, baseline.stats)
     plan = edge_plan(graph.edge_index, len(batch), torch.float32)
@@ -177,17 +178,18 @@ def test_rollout_in_runs_equals_the_reference_layers(baseline, dm):
     encoding = baseline.one_hot(torch.from_numpy(dm.dataset("test").material_index))
     model = copy.deepcopy(baseline)
     paths = {}
-    for name, fast, in_runs in [
-        ("runs", True, True),
-        ("whole", True, False),
-        ("ref", False, False),
+    for name, fast, in_runs, kernel in [
+        ("kernel", True, True, True),
+        ("runs", True, True, False),
+        ("whole", True, False, False),
+        ("ref", False, False, False),
     ]:
-        model.gns.fast, model.gns.in_runs = fast, in_runs
+        model.gns.fast, model.gns.in_runs, model.gns.kernel = fast, in_runs, kernel
         paths[name] = rollout(model, window, batch, encoding, 20)
     pos, diverged = paths["runs"]
     assert not diverged.any() and torch.isfinite(pos).all()
     assert (pos[-1] - window[:, -1]).abs().max() > 1e-3  # the particles moved
-    for name in ("whole", "ref"):
+    for name in ("kernel", "whole", "ref"):
         torch.testing.assert_close(pos, paths[name][0], atol=2e-6, rtol=0, msg=name)
         assert torch.equal(diverged, paths[name][1])
 

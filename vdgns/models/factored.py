@@ -38,12 +38,21 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vdgns.models import kernels
 from vdgns.models.sparse import EdgePlan, _use_csr, edge_first_layer, edge_plan, scatter_sum
 
 if TYPE_CHECKING:
     from vdgns.models.gns import GNS, InteractionNetwork
 
-__all__ = ["RUN_EDGES", "block", "factorable", "factored_block", "process", "reuse_buffers"]
+__all__ = [
+    "RUN_EDGES",
+    "block",
+    "factorable",
+    "factored_block",
+    "fusable",
+    "process",
+    "reuse_buffers",
+]
 
 #: Edges per run of the inference path: the (RUN_EDGES, 48) float32 tensors of a run (~1.5 MB)
 #: stay in a core's L2 cache; the measurement is in docs/benchmarks.md, "(c) Rollouts".
@@ -89,6 +98,27 @@ def factorable(gns: GNS) -> bool:
     return plain and hidden and gns.residual != "block"
 
 
+def fusable(gns: GNS, node: Tensor, edge_attr: Tensor) -> bool:
+    """Whether the compiled kernel (:mod:`vdgns.models.kernels`) can run the edges of ``gns``:
+    a :func:`factorable` model whose edge MLPs (encoder and blocks) are ``Linear, Tanh, Linear``
+    with a hidden width of 16..128 in steps of 16 (the paper's: 48), at least one block, float32
+    CPU tensors outside autocast."""
+    if not gns.processor or not factorable(gns):
+        return False
+    if node.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+        return False
+    if node.dtype != torch.float32 or edge_attr.dtype != torch.float32:
+        return False
+    for mlp in [gns.edge_encoder, *(b.edge_mlp for b in gns.processor)]:
+        layers = list(mlp.layers)
+        if len(layers) != 3 or not isinstance(layers[1], nn.Tanh):
+            return False
+        width = layers[0].out_features
+        if width % 16 or not 16 <= width <= 128:
+            return False
+    return True
+
+
 def process(
     gns: GNS, node: Tensor, edge_index: Tensor, edge_attr: Tensor, run_edges: int = RUN_EDGES
 ) -> Tensor:
@@ -102,6 +132,11 @@ def process(
         run_edges: edges per run of the inference path (:func:`_process_in_runs`).
     """
     plan = edge_plan(edge_index, node.shape[0], node.dtype, gns.sparse)
+    if gns.kernel and not torch.is_grad_enabled() and fusable(gns, node, edge_attr):
+        op = kernels.edge_block()
+        crow = plan.crow if op is not None else None
+        if crow is not None:
+            return _process_fused(gns, node, edge_attr, plan, crow, op)
     inference = gns.in_runs and not torch.is_grad_enabled()
     if inference and factorable(gns) and _use_csr(plan, node, edge_attr):
         runs = plan.runs(run_edges)
@@ -226,6 +261,57 @@ def _process_in_runs(
         aggregated = F.linear(summed, last.weight) + plan.degree * last.bias
         node = layer.node_mlp(torch.cat([node, aggregated], dim=-1))
         hidden, weight, bias = store, last.weight, last.bias
+    return node
+
+
+def _process_fused(
+    gns: GNS, node: Tensor, edge_attr: Tensor, plan: EdgePlan, crow: Tensor, op
+) -> Tensor:
+    """:func:`process` of a :func:`fusable` model without gradients, each block's edges in one
+    call of the compiled kernel (:func:`vdgns.models.kernels.edge_block`).
+
+    Per block: the sender and receiver projections per node (the folded biases on the sender's),
+    the kernel over the edges (the first block computes the edge encoder's hidden layer on the
+    fly from the edge attributes), the sum at the receivers through the block's last linear
+    layer, the node MLP. The hidden edge latents the next block reads are kept in one ``(E, H)``
+    buffer, written over the rows just read; the last block keeps none.
+    """
+    encoder, lat = gns.edge_encoder, gns.latent
+    pre = encoder.linears[0]
+    pre_weight, pre_bias = pre.weight.t().contiguous(), pre.bias.contiguous()
+    weight, bias = encoder.linears[-1].weight, encoder.linears[-1].bias
+    senders, receivers = plan.senders.contiguous(), plan.receivers.contiguous()
+    src, store = edge_attr.contiguous(), None
+    blocks = list(gns.processor)
+    for k, layer in enumerate(blocks):
+        first, last = layer.edge_mlp.linears[0], layer.edge_mlp.linears[-1]
+        w_e, w = first.weight[:, :lat], first.weight
+        product = (w_e @ weight).t().contiguous()
+        sender = F.linear(node, w[:, lat : 2 * lat], F.linear(bias, w_e, first.bias))
+        receiver = F.linear(node, w[:, 2 * lat :])
+        keep = None
+        if k + 1 < len(blocks):
+            keep = store = (
+                store
+                if store is not None
+                else _edge_buffer(edge_attr.shape[0], last.in_features, node)
+            )
+        first_block = k == 0
+        summed = op(
+            sender.contiguous(),
+            receiver.contiguous(),
+            src,
+            product,
+            pre_weight if first_block else None,
+            pre_bias if first_block else None,
+            senders,
+            receivers,
+            crow,
+            keep,
+        )
+        aggregated = F.linear(summed, last.weight) + plan.degree * last.bias
+        node = layer.node_mlp(torch.cat([node, aggregated], dim=-1))
+        src, weight, bias = keep, last.weight, last.bias
     return node
 
 

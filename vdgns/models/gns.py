@@ -138,6 +138,9 @@ class GNS(nn.Module):
     #: without gradients, run the fast path over the edges in cache-sized runs
     #: (:data:`vdgns.models.factored.RUN_EDGES`; False: over whole (E, H) tensors)
     in_runs: bool = True
+    #: without gradients on the CPU, run each block's edges through the compiled kernel of
+    #: :mod:`vdgns.models.kernels` where it builds (False: the torch paths above)
+    kernel: bool = True
 
     def __init__(
         self,

@@ -70,6 +70,7 @@ class EdgePlan:
         self._by_receiver: Tensor | None = None
         self._by_sender: Tensor | None = None
         self._bags: Tensor | None = None
+        self._crow: Tensor | bool | None = None
 
     @property
     def bags(self) -> Tensor:
@@ -78,6 +79,19 @@ class EdgePlan:
         if self._bags is None:
             self._bags = torch.stack([self.senders, self.receivers + self.n_nodes], dim=1)
         return self._bags
+
+    @property
+    def crow(self) -> Tensor | None:
+        """``(N + 1,)`` long: receiver ``i`` gets the edges ``crow[i] .. crow[i + 1] - 1``; None
+        when the edges are not sorted by receiver (built once)."""
+        if self._crow is None:
+            if not bool((self.receivers[1:] >= self.receivers[:-1]).all()):
+                self._crow = False
+            else:
+                crow = self._count.new_zeros(self.n_nodes + 1)
+                torch.cumsum(self._count, 0, out=crow[1:])
+                self._crow = crow
+        return None if self._crow is False else self._crow
 
     def runs(self, size: int) -> list[tuple[int, int, int, int, Tensor]] | None:
         """The edges in consecutive runs of about ``size``, cut between receivers, for the
@@ -89,10 +103,11 @@ class EdgePlan:
         inside a run as empty rows); ``None`` when the edges are not sorted by receiver
         (:func:`vdgns.data.neighbors.radius_graph` sorts them) or the CSR products are off.
         """
-        if not self.sparse or not bool((self.receivers[1:] >= self.receivers[:-1]).all()):
+        if not self.sparse:
             return None
-        crow = torch.zeros(self.n_nodes + 1, dtype=torch.long, device=self.receivers.device)
-        torch.cumsum(self._count, 0, out=crow[1:])
+        crow = self.crow
+        if crow is None:
+            return None
         n_edges = self.receivers.numel()
         marks = torch.arange(size, max(size, n_edges), size, device=crow.device)
         cuts = torch.searchsorted(crow, marks, side="left").tolist()

@@ -1,0 +1,237 @@
+"""The compiled edge kernel of the inference path: its tanh, its blocks against the torch paths,
+its checks, and its build (once per machine, atomic, with a fallback)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from vdgns.models import GNS, factored, kernels
+from vdgns.models.sparse import edge_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compiler_here() -> bool:
+    from torch.utils.cpp_extension import is_ninja_available
+
+    return shutil.which(os.environ.get("CXX", "c++")) is not None and is_ninja_available()
+
+
+@pytest.fixture(scope="module")
+def op():
+    """The kernel; where a compiler and ninja exist it must build (a failure is a failure)."""
+    if not _compiler_here():
+        pytest.skip("no C++ compiler or ninja on this machine: the torch path serves")
+    block = kernels.edge_block()
+    assert block is not None, "the edge kernel did not build with the compiler found"
+    return block
+
+
+def _graph(n: int, per_node: int, seed: int):
+    """Edges sorted by receiver (as radius_graph gives them), with nodes that receive nothing
+    (the first and the last) and one node that receives 60 edges."""
+    gen = torch.Generator().manual_seed(seed)
+    receivers = torch.randint(1, n - 1, (per_node * n,), generator=gen)
+    receivers[:60] = n // 2
+    senders = torch.randint(0, n, (per_node * n,), generator=gen)
+    order = torch.argsort(receivers * n + senders)
+    edge_index = torch.stack([senders[order], receivers[order]])
+    x = torch.randn(n, 14, generator=gen)
+    return x, edge_index, torch.randn(edge_index.shape[1], 3, generator=gen)
+
+
+def test_tanh_to_float_precision(op) -> None:
+    """One edge per node, no product: the sums are the kernel's tanh of the sender table, within
+    a few float roundings of tanh over -12..12 (both tails included)."""
+    x = torch.linspace(-12, 12, 48 * 4001, dtype=torch.float64)
+    table = x.float().view(-1, 48).contiguous()
+    n = table.shape[0]
+    index = torch.arange(n)
+    zeros = torch.zeros(n, 48)
+    out = op(
+        table,
+        zeros,
+        zeros,
+        torch.zeros(48, 48),
+        None,
+        None,
+        index,
+        index,
+        torch.arange(n + 1),
+        None,
+    )
+    error = (out.double() - torch.tanh(table.double())).abs()
+    assert error.max() < 5e-7
+    small = table.abs() < 1e-3
+    assert (error[small] / table.double().abs()[small].clamp_min(1e-30)).max() < 5e-7
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"hidden_size": 32, "latent_size": 24},
+        {"hidden_size": 128},
+        {"message_passing_steps": 1},
+        {"message_passing_steps": 5},
+        {"residual": "none"},
+    ],
+)
+def test_kernel_equals_the_torch_paths(op, kwargs: dict) -> None:
+    """Node latents of the kernel path (each block's edges in one call, its buffer written over
+    the rows just read) equal the run path's and the reference layers', kept buffer or not."""
+    torch.manual_seed(3)
+    model = GNS(**kwargs)
+    x, edge_index, edge_attr = _graph(300, 20, seed=1)
+    assert factored.fusable(model, x, edge_attr)
+    with torch.no_grad():
+        node = model.node_encoder(x)
+        outs = {}
+        for name, kernel, fast in [
+            ("kernel", True, True),
+            ("runs", False, True),
+            ("ref", False, False),
+        ]:
+            model.kernel, model.fast = kernel, fast
+            outs[name] = model(x, edge_index, edge_attr)
+        model.kernel, model.fast = True, True
+        with factored.reuse_buffers():
+            kept = [model(x, edge_index, edge_attr) for _ in range(2)]
+            small = _graph(40, 5, seed=2)
+            model.kernel = False
+            small_torch = model(*small)
+            model.kernel = True
+            small_kernel = model(*small)
+        fused = factored.process(model, node, edge_index, edge_attr)
+    for other in ("runs", "ref"):
+        torch.testing.assert_close(outs["kernel"], outs[other], atol=2e-6, rtol=1e-5)
+    assert torch.equal(kept[0], outs["kernel"]) and torch.equal(kept[1], outs["kernel"])
+    torch.testing.assert_close(small_kernel, small_torch, atol=2e-6, rtol=1e-5)
+    assert fused.shape == (300, model.latent)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"activation": "relu"}, {"hidden_layers": 2}, {"hidden_size": 40}, {"layer_norm": True}],
+)
+def test_configurations_the_kernel_does_not_serve(kwargs: dict) -> None:
+    """Other activations, more hidden layers, widths not in steps of 16, LayerNorm: the torch
+    path, the same function."""
+    model = GNS(**kwargs)
+    x, edge_index, edge_attr = _graph(60, 10, seed=4)
+    assert not factored.fusable(model, x, edge_attr)
+    with torch.no_grad():
+        out = model(x, edge_index, edge_attr)
+        model.fast = False
+        torch.testing.assert_close(out, model(x, edge_index, edge_attr), atol=1e-5, rtol=1e-4)
+    assert not factored.fusable(GNS(), x.double(), edge_attr.double())
+
+
+def test_kernel_with_gradients_or_unsorted_edges_is_not_taken(op) -> None:
+    """Training (gradients on) and edges not sorted by receiver take the torch paths."""
+    torch.manual_seed(0)
+    model = GNS()
+    x, edge_index, edge_attr = _graph(80, 10, seed=5)
+    perm = torch.randperm(edge_index.shape[1], generator=torch.Generator().manual_seed(0))
+    assert edge_plan(edge_index[:, perm], 80, torch.float32).crow is None
+    with torch.no_grad():
+        sorted_out = model(x, edge_index, edge_attr)
+        shuffled = model(x, edge_index[:, perm], edge_attr[perm])
+    torch.testing.assert_close(shuffled, sorted_out, atol=2e-6, rtol=1e-5)
+    out = model(x, edge_index, edge_attr)
+    assert out.requires_grad
+    torch.testing.assert_close(out.detach(), sorted_out, atol=2e-6, rtol=1e-5)
+
+
+def test_kernel_rejects_bad_input(op) -> None:
+    """Indices outside the node table, a crow that does not match, other dtypes: clear errors."""
+    n, e = 4, 6
+    table = torch.zeros(n, 16)
+    src, product = torch.zeros(e, 16), torch.zeros(16, 16)
+    receivers = torch.tensor([0, 0, 1, 2, 3, 3])
+    crow = torch.tensor([0, 2, 3, 4, 6])
+    good = torch.tensor([0, 1, 2, 3, 0, 1])
+    assert op(table, table, src, product, None, None, good, receivers, crow, None).shape == (n, 16)
+    with pytest.raises(RuntimeError, match="sender indices outside"):
+        op(table, table, src, product, None, None, good + 3, receivers, crow, None)
+    with pytest.raises(RuntimeError, match="crow does not match"):
+        op(table, table, src, product, None, None, good, receivers, crow - 1, None)
+    with pytest.raises(RuntimeError, match="contiguous CPU tensor"):
+        op(table.double(), table, src, product, None, None, good, receivers, crow, None)
+    with pytest.raises(RuntimeError, match="width 20"):
+        op(
+            torch.zeros(n, 20),
+            torch.zeros(n, 20),
+            src,
+            torch.zeros(16, 20),
+            None,
+            None,
+            good,
+            receivers,
+            crow,
+            None,
+        )
+
+
+_PROBE = """
+import torch, warnings
+from vdgns.models import GNS, kernels
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    op = kernels.edge_block()
+torch.manual_seed(0)
+x, ei = torch.randn(50, 14), torch.stack([torch.arange(200) % 50, torch.arange(200) // 4])
+with torch.no_grad():
+    out = GNS()(x, ei, torch.randn(200, 3))
+print("op", op is not None, "warned", any("edge kernel is unavailable" in str(w.message) for w in caught),
+      "sum", f"{out.sum().item():.6f}")
+"""
+
+
+def _probe(cache: Path, **env) -> subprocess.Popen:
+    environ = {**os.environ, "VDGNS_CACHE": str(cache), "PYTHONPATH": str(ROOT)}
+    environ.pop("VDGNS_KERNEL", None)
+    environ.update(env)
+    return subprocess.Popen(
+        [sys.executable, "-c", _PROBE],
+        env=environ,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _result(proc: subprocess.Popen) -> str:
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-2000:]
+    return out.strip().splitlines()[-1]
+
+
+def test_build_is_shared_atomic_and_falls_back(op, tmp_path: Path) -> None:
+    """Two processes building into an empty cache at once both get the kernel and leave one
+    library and no partial file; a third loads it without building; a cache that cannot be
+    written, or VDGNS_KERNEL=0, gives the torch path (one warning for the first), the same
+    outputs."""
+    cache = tmp_path / "cache"
+    first = [_probe(cache) for _ in range(2)]
+    results = [_result(p) for p in first]
+    assert all(r.startswith("op True warned False") for r in results), results
+    built = sorted(p.name for p in (cache / "kernels").iterdir())
+    assert built == [f"vdgns_edges_{kernels.kernel_key()}.so"], built
+    again = _result(_probe(cache))
+    assert again == results[0]
+    unwritable = tmp_path / "file"
+    unwritable.write_text("not a directory")
+    fallback = _result(_probe(unwritable))
+    assert fallback.startswith("op False warned True")
+    off = _result(_probe(cache, VDGNS_KERNEL="0"))
+    assert off.startswith("op False warned False")
+    sums = {float(r.split()[-1]) for r in (again, fallback, off)}
+    assert max(sums) - min(sums) < 1e-4, sums

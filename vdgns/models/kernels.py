@@ -1,0 +1,123 @@
+"""The compiled edge kernel of the inference path (``edge_kernel.cpp``), built on first use.
+
+Without gradients on the CPU, :func:`vdgns.models.factored.process` runs each message-passing
+block's edges (both gathers, the edge product, the tanh, the stored hidden latents and the sum at
+the receivers) in one C++ pass over the edges, tile by tile in registers, instead of eager
+torch's pass per op (docs/benchmarks.md, "(c) Rollouts"). The numbers are those of the torch
+path up to float rounding (``tests/test_kernels.py``).
+
+The kernel is compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler and
+``ninja`` are needed; both come with most Linux systems, ``pip install ninja`` otherwise), for this
+CPU (``-march=native``), and cached under ``$VDGNS_CACHE`` (default ``~/.cache/vdgns``) in a file
+named by a hash of the source, the compiler flags, the torch version and the CPU's instruction
+sets, so machines that share a home directory each get their own. A build goes to a temporary
+directory and is moved into place in one rename: processes building at the same time, or a build
+killed half-way, never leave a broken file. Where the build fails the inference path stays the
+torch one, with one warning saying why; ``VDGNS_KERNEL=0`` turns the kernel off.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import tempfile
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+__all__ = ["cache_dir", "edge_block", "kernel_key"]
+
+SOURCE = Path(__file__).with_name("edge_kernel.cpp")
+FLAGS = ("-O3", "-march=native", "-fopenmp")
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept: ``$VDGNS_CACHE/kernels`` (default ``~/.cache/vdgns``)."""
+    root = os.environ.get("VDGNS_CACHE") or Path.home() / ".cache" / "vdgns"
+    return Path(root) / "kernels"
+
+
+def _cpu_features() -> str:
+    """The CPU's instruction-set flags (``/proc/cpuinfo``), else the platform's description."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return f"{platform.machine()} {platform.processor()}"
+
+
+def kernel_key() -> str:
+    """The hash that names this machine's build: source, flags, torch version, CPU features."""
+    digest = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), torch.__version__.encode()):
+        digest.update(part)
+    digest.update(_cpu_features().encode())
+    return digest.hexdigest()[:16]
+
+
+def _build(name: str, target: Path) -> None:
+    """Compile the kernel (which also loads it) and move the library to ``target`` atomically."""
+    from torch.utils import cpp_extension
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{name}-") as tmp:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cpp_extension.load(
+                name,
+                [str(SOURCE)],
+                extra_cflags=list(FLAGS),
+                build_directory=tmp,
+                is_python_module=False,
+                verbose=False,
+            )
+        partial = Path(tmp) / f"{name}.so.partial"
+        shutil.copyfile(Path(tmp) / f"{name}.so", partial)
+        os.replace(partial, target)
+
+
+@functools.cache
+def _load() -> Callable | None:
+    """``torch.ops.vdgns_edges.block``, or None (kernel off, or it could not be built/loaded)."""
+    if os.environ.get("VDGNS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    name = f"vdgns_edges_{kernel_key()}"
+    target = cache_dir() / f"{name}.so"
+    try:
+        if target.exists():
+            torch.ops.load_library(str(target))
+        else:
+            _build(name, target)
+        return torch.ops.vdgns_edges.block
+    except Exception as exc:  # noqa: BLE001 - any build failure falls back to the torch path
+        warnings.warn(
+            f"vdgns: the compiled edge kernel is unavailable ({type(exc).__name__}: "
+            f"{str(exc).strip().splitlines()[-1] if str(exc).strip() else exc!r}); rollouts and "
+            f"evaluation use the torch path (the same numbers, slower). It needs a C++ compiler, "
+            f"ninja (pip install ninja) and a writable cache directory ({cache_dir()}, set "
+            "VDGNS_CACHE to move it); set VDGNS_KERNEL=0 to silence this.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+
+
+def edge_block() -> Callable | None:
+    """The compiled block op, built or loaded on the first call; None where it is unavailable.
+
+    ``op(sender, receiver, src, product, pre_weight, pre_bias, senders, receivers, crow, store)
+    -> summed``: for edges sorted by receiver (``crow``: ``(N + 1,)`` offsets of each receiver's
+    edges), ``h_e = tanh(x_e @ product + sender[senders[e]] + receiver[receivers[e]])`` with
+    ``x_e = src[e]``, or ``x_e = tanh(src[e] @ pre_weight + pre_bias)`` when a pre-layer is given
+    (the edge encoder's hidden layer, ``pre_weight`` transposed ``(in, K)``); ``h_e`` is written
+    to ``store[e]`` when ``store`` is given (it may be ``src`` itself); returns the ``(N, H)``
+    sums of ``h_e`` at the receivers. float32, contiguous; ``H`` 16..128 in steps of 16.
+    """
+    return _load()
