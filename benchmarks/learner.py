@@ -805,17 +805,27 @@ def forward_ops(model, window: torch.Tensor, batch: torch.Tensor, enc: torch.Ten
             model.predict_acceleration(graph, enc)
     ops: dict[str, float] = {}
     for ev in prof.events():
-        if ev.name.startswith("aten::"):
+        if ev.name.startswith(("aten::", "vdgns_edges::")):
             ops[ev.name] = ops.get(ev.name, 0.0) + ev.self_cpu_time_total / 1e6
     top = dict(sorted(ops.items(), key=lambda kv: -kv[1])[:6])
     top["other ops"] = sum(ops.values()) - sum(top.values())
     return top
 
 
+#: the inference paths of ``GNS.forward`` without gradients: (``GNS.in_runs``, ``GNS.kernel``)
+PATHS = {"kernel": (True, True), "runs": (True, False), "whole": (False, False)}
+
+
+def set_path(gns, path: str) -> None:
+    """Make ``gns`` take one of :data:`PATHS`: the compiled edge kernel, cache-sized runs of
+    eager ops, or eager ops on whole ``(E, H)`` tensors."""
+    gns.in_runs, gns.kernel = PATHS[path]
+
+
 def rollout_table(dm, model, steady, args) -> dict:
     """Particle-steps per second of batched rollouts of 1, 8 and 120 test trajectories beside
-    the edge-MLP floor; for each, the step's parts and the whole-tensor path
-    (``GNS.in_runs = False``) against the run path, in interleaved rounds.
+    the edge-MLP floor; for each, the step's parts and the three inference paths
+    (:data:`PATHS`; the kernel only where it builds), in interleaved rounds.
 
     The floor: the FLOPs of the edge MLPs as ``GNS.forward`` computes them
     (:func:`~benchmarks.flops.gns_computed_flops` with no nodes) at the ``torch.mm`` rate of the
@@ -823,9 +833,12 @@ def rollout_table(dm, model, steady, args) -> dict:
     the rate of one run's product, ``(RUN_EDGES, 48) @ (48, 48)``, whose operands sit in the cache
     (a stricter floor).
     """
+    from vdgns.models import kernels
     from vdgns.models.factored import RUN_EDGES
     from vdgns.models.rollout import rollout
 
+    paths = ["whole", "runs"] + (["kernel"] if kernels.edge_block() is not None else [])
+    default = paths[-1]
     ds = dm.dataset("test")
     sizes = np.array(ds.info.n_particles)
     gns = model.gns
@@ -838,11 +851,11 @@ def rollout_table(dm, model, steady, args) -> dict:
         steps = max(2, int(args.rollout_particle_steps // window.shape[0]))
         steps = min(steps, args.rollout_steps)
         rollout(steady, window, batch, enc, 2)  # warm-up
-        times: dict[str, list[float]] = {"whole": [], "runs": [], "no_forward": []}
-        parts: dict[str, list[dict]] = {"whole": [], "runs": []}
+        times: dict[str, list[float]] = {p: [] for p in [*paths, "no_forward"]}
+        parts: dict[str, list[dict]] = {p: [] for p in paths}
         for _ in range(args.rollout_rounds):
-            for path in ("whole", "runs"):
-                gns.in_runs = path == "runs"
+            for path in paths:
+                set_path(gns, path)
                 t0 = time.perf_counter()
                 rollout(steady, window, batch, enc, steps)
                 times[path].append((time.perf_counter() - t0) / steps)
@@ -852,10 +865,10 @@ def rollout_table(dm, model, steady, args) -> dict:
             times["no_forward"].append((time.perf_counter() - t0) / steps)
         ops = {}
         if n == max(args.rollout_sizes):
-            for path in ("whole", "runs"):
-                gns.in_runs = path == "runs"
+            for path in paths:
+                set_path(gns, path)
                 ops[path] = forward_ops(model, window, batch, enc)
-        gns.in_runs = True
+        set_path(gns, default)
         step = {k: float(np.median(v)) for k, v in times.items()}
         part = {
             path: {k: float(np.median([p[k] for p in v])) for k in v[0]}
@@ -872,16 +885,18 @@ def rollout_table(dm, model, steady, args) -> dict:
                 "edges": graph_edges,
                 "steps": steps,
                 "rounds": args.rollout_rounds,
-                "step_s": step["runs"],
-                "step_s_whole": step["whole"],
-                "step_s_range": [float(min(times["runs"])), float(max(times["runs"]))],
-                "particle_steps_per_s": window.shape[0] / step["runs"],
-                "particle_steps_per_s_whole": window.shape[0] / step["whole"],
-                "ab_whole_over_runs": float(
-                    np.median(np.array(times["whole"]) / np.array(times["runs"]))
-                ),
-                "parts_s": part["runs"],
-                "parts_s_whole": part["whole"],
+                "path": default,
+                "step_s": step[default],
+                "step_s_by_path": {p: step[p] for p in paths},
+                "step_s_range": [float(min(times[default])), float(max(times[default]))],
+                "particle_steps_per_s": window.shape[0] / step[default],
+                "particle_steps_per_s_by_path": {p: window.shape[0] / step[p] for p in paths},
+                "ab_over_default": {
+                    p: float(np.median(np.array(times[p]) / np.array(times[default])))
+                    for p in paths
+                },
+                "parts_s": part[default],
+                "parts_s_by_path": part,
                 "step_s_no_forward": step["no_forward"],
                 "forward_ops_s": ops,
                 "edge_gflop": edge_flops / 1e9,
@@ -891,11 +906,11 @@ def rollout_table(dm, model, steady, args) -> dict:
                 "floor_s": floor,
                 "mm_gflops_in_cache": cached,
                 "floor_in_cache_s": edge_flops / (cached * 1e9),
-                "ratio_to_floor": step["runs"] / floor,
-                "ratio_to_floor_whole": step["whole"] / floor,
+                "ratio_to_floor": step[default] / floor,
+                "ratio_to_floor_by_path": {p: step[p] / floor for p in paths},
             }
         )
-    return {"rows": rows, "target_ratio": ROLLOUT_TARGET}
+    return {"rows": rows, "paths": paths, "target_ratio": ROLLOUT_TARGET}
 
 
 def _edges(model, window: torch.Tensor, batch: torch.Tensor) -> int:
@@ -1027,22 +1042,29 @@ def _appearance_lines(res: dict) -> list[str]:
 
 def format_rollout_table(table: dict) -> list[str]:
     """The particle-steps table of (c) and the step's parts."""
+    paths = table["paths"]
+    default = paths[-1]
+    others = [p for p in paths if p != default]
     lines = [
         "    batched rollouts beside the edge-MLP floor (the edge FLOPs GNS.forward computes at the "
         "torch.mm rate of (E, 48) @ (48, 48));",
-        "    runs: the inference path in cache-sized runs of edges (GNS.in_runs, the default); "
-        "whole: on whole (E, 48) tensors, interleaved",
+        f"    ms/step on the default inference path ({default}); kernel: the compiled edge kernel "
+        "(GNS.kernel), runs: eager ops in cache-sized runs of edges (GNS.in_runs), whole: eager "
+        "ops on whole (E, 48) tensors, interleaved",
         f"    {'trajectories':>12} {'particles':>9} {'edges':>8} {'ms/step':>8} "
         f"{'particle-steps/s':>16} {'edge GFLOP':>10} {'mm GF/s':>7} {'floor ms':>8} "
-        f"{'x floor':>7} {'whole ms':>8} {'whole/runs':>10}",
+        f"{'x floor':>7}" + "".join(f" {p + ' ms':>8} {p + '/' + default:>12}" for p in others),
     ]
     for row in table["rows"]:
         lines.append(
             f"    {row['trajectories']:>12} {row['particles']:>9} {row['edges']:>8} "
             f"{1e3 * row['step_s']:>8.1f} {row['particle_steps_per_s']:>16.0f} "
             f"{row['edge_gflop']:>10.2f} {row['mm_gflops']:>7.0f} {1e3 * row['floor_s']:>8.1f} "
-            f"{row['ratio_to_floor']:>7.2f} {1e3 * row['step_s_whole']:>8.1f} "
-            f"{row['ab_whole_over_runs']:>10.2f}"
+            f"{row['ratio_to_floor']:>7.2f}"
+            + "".join(
+                f" {1e3 * row['step_s_by_path'][p]:>8.1f} {row['ab_over_default'][p]:>12.2f}"
+                for p in others
+            )
         )
     lines.append(
         "    in-cache floor (the same FLOPs at the rate of one run's (8192, 48) @ (48, 48)): "
@@ -1066,20 +1088,20 @@ def format_rollout_table(table: dict) -> list[str]:
         "minus the graph)"
     )
     for row in table["rows"]:
-        for path, key in (("runs", "parts_s"), ("whole", "parts_s_whole")):
-            p = row[key]
-            own = row["step_s_no_forward"] - row["parts_s"]["graph"]
+        own = row["step_s_no_forward"] - row["parts_s"]["graph"]
+        for path in reversed(paths):
+            p = row["parts_s_by_path"][path]
             lines.append(
-                f"    {row['trajectories']:>4} ({path:>5}): graph {1e3 * p['graph']:.1f} ms "
+                f"    {row['trajectories']:>4} ({path:>6}): graph {1e3 * p['graph']:.1f} ms "
                 f"(neighbours {1e3 * p['neighbours']:.1f}), GNS forward {1e3 * p['forward']:.1f} "
                 f"ms, rollout's own {1e3 * own:.1f} ms; sum "
                 f"{1e3 * (p['graph'] + p['forward'] + own):.1f} ms of the measured "
-                f"{1e3 * row['step_s' if path == 'runs' else 'step_s_whole']:.1f}"
+                f"{1e3 * row['step_s_by_path'][path]:.1f}"
             )
         for path, ops in row["forward_ops_s"].items():
             lines.append(
                 f"    GNS forward of {row['trajectories']} ({path}) by op, self time: "
-                + ", ".join(f"{k.removeprefix('aten::')} {1e3 * v:.1f}" for k, v in ops.items())
+                + ", ".join(f"{k.split('::')[-1]} {1e3 * v:.1f}" for k, v in ops.items())
                 + " ms"
             )
     return lines
