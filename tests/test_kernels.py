@@ -1,5 +1,6 @@
-"""The compiled edge kernel of the inference path: its tanh, its blocks against the torch paths,
-its checks, and its build (once per machine, atomic, with a fallback)."""
+"""The compiled kernels: the edge kernel's tanh and blocks against the torch paths, the motion
+maps against theirs, their checks, and their build (once per machine, atomic, with a
+fallback)."""
 
 from __future__ import annotations
 
@@ -28,9 +29,9 @@ def _compiler_here() -> bool:
 def op():
     """The kernel; where a compiler and ninja exist it must build (a failure is a failure)."""
     if not _compiler_here():
-        pytest.skip("no C++ compiler or ninja on this machine: the torch path serves")
+        pytest.skip("no C++ compiler or ninja on this machine: the torch paths serve")
     block = kernels.edge_block()
-    assert block is not None, "the edge kernel did not build with the compiler found"
+    assert block is not None, "the kernels did not build with the compiler found"
     return block
 
 
@@ -180,6 +181,39 @@ def test_kernel_rejects_bad_input(op) -> None:
         )
 
 
+def test_motion_maps_equal_the_torch_path(op, dm) -> None:
+    """The compiled motion maps equal the torch path's exactly: real training videos of the tiny
+    data set, random bytes with still parts and changes at the threshold, 1, 3 and 4 channels,
+    pools 1 to 16, thresholds from 0 to the largest change, one frame, a non-contiguous video."""
+    from tests.conftest import batches
+    from vdgns.models.video import motion_maps
+
+    assert kernels.motion_maps() is not None
+    real = batches(dm, dm.train_dataloader(), 1)[0]["video"]
+    g = torch.Generator().manual_seed(0)
+    noisy = torch.randint(0, 256, (2, 6, 32, 48, 3), dtype=torch.uint8, generator=g)
+    noisy[:, :, :16] = 7
+    noisy[:, 2:4, 16:20] = noisy[:, 1:2, 16:20] + 5  # changes at the threshold (5 of 5.1)
+    videos = [real, noisy, noisy[..., :1], torch.cat([noisy, noisy[..., :1]], -1)]
+    videos.append(noisy.transpose(2, 3))  # not contiguous
+    for video in videos:
+        for threshold, pool in ((0.02, 1), (0.02, 4), (0.1, 2), (0.02, 16), (0.0, 2), (0.999, 1)):
+            if video.shape[2] % pool or video.shape[3] % pool:
+                continue
+            fast = motion_maps(video, threshold, pool)
+            slow = motion_maps(video, threshold, pool, kernel=False)
+            assert fast.dtype == slow.dtype == torch.float32
+            assert torch.equal(fast, slow), (tuple(video.shape), threshold, pool)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=r"threshold must be in \[0, 1\)"):
+            motion_maps(real, bad, 4)
+    one = motion_maps(noisy[:, :1], 0.02, 4)
+    assert torch.equal(one, torch.zeros(2, 1, 8, 12))
+    half = motion_maps(real, 0.02, 4, dtype=torch.bfloat16)
+    assert half.dtype == torch.bfloat16
+    assert torch.equal(half, motion_maps(real, 0.02, 4, torch.bfloat16, kernel=False))
+
+
 _PROBE = """
 import torch, warnings
 from vdgns.models import GNS, kernels
@@ -190,7 +224,7 @@ torch.manual_seed(0)
 x, ei = torch.randn(50, 14), torch.stack([torch.arange(200) % 50, torch.arange(200) // 4])
 with torch.no_grad():
     out = GNS()(x, ei, torch.randn(200, 3))
-print("op", op is not None, "warned", any("edge kernel is unavailable" in str(w.message) for w in caught),
+print("op", op is not None, "warned", any("kernels are unavailable" in str(w.message) for w in caught),
       "sum", f"{out.sum().item():.6f}")
 """
 
@@ -224,7 +258,7 @@ def test_build_is_shared_atomic_and_falls_back(op, tmp_path: Path) -> None:
     results = [_result(p) for p in first]
     assert all(r.startswith("op True warned False") for r in results), results
     built = sorted(p.name for p in (cache / "kernels").iterdir())
-    assert built == [f"vdgns_edges_{kernels.kernel_key()}.so"], built
+    assert built == [f"vdgns_kernels_{kernels.kernel_key()}.so"], built
     again = _result(_probe(cache))
     assert again == results[0]
     unwritable = tmp_path / "file"

@@ -1,19 +1,24 @@
-"""The compiled edge kernel of the inference path (``edge_kernel.cpp``), built on first use.
+"""The compiled CPU kernels of ``kernels.cpp``, built on first use.
 
-Without gradients on the CPU, :func:`vdgns.models.factored.process` runs each message-passing
-block's edges (both gathers, the edge product, the tanh, the stored hidden latents and the sum at
-the receivers) in one C++ pass over the edges, tile by tile in registers, instead of eager
-torch's pass per op (docs/benchmarks.md, "(c) Rollouts"). The numbers are those of the torch
-path up to float rounding (``tests/test_kernels.py``).
+* :func:`edge_block`: without gradients on the CPU, :func:`vdgns.models.factored.process` runs
+  each message-passing block's edges (both gathers, the edge product, the tanh, the stored hidden
+  latents and the sum at the receivers) in one pass over the edges, tile by tile in registers,
+  instead of eager torch's pass per op (docs/benchmarks.md, "(c) Rollouts"): the numbers of the
+  torch path up to float rounding.
+* :func:`motion_maps`: the default video encoder's motion maps of uint8 videos
+  (:func:`vdgns.models.video.motion_maps`) in one read of the video bytes: the same numbers
+  exactly.
 
-The kernel is compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler and
+``tests/test_kernels.py`` compares both with the torch paths.
+
+The kernels are compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler and
 ``ninja`` are needed; both come with most Linux systems, ``pip install ninja`` otherwise), for this
 CPU (``-march=native``), and cached under ``$VDGNS_CACHE`` (default ``~/.cache/vdgns``) in a file
 named by a hash of the source, the compiler flags, the torch version and the CPU's instruction
 sets, so machines that share a home directory each get their own. A build goes to a temporary
 directory and is moved into place in one rename: processes building at the same time, or a build
-killed half-way, never leave a broken file. Where the build fails the inference path stays the
-torch one, with one warning saying why; ``VDGNS_KERNEL=0`` turns the kernel off.
+killed half-way, never leave a broken file. Where the build fails the torch paths serve, with one
+warning saying why; ``VDGNS_KERNEL=0`` turns the kernels off.
 """
 
 from __future__ import annotations
@@ -30,9 +35,9 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "edge_block", "kernel_key"]
+__all__ = ["cache_dir", "edge_block", "kernel_key", "motion_maps"]
 
-SOURCE = Path(__file__).with_name("edge_kernel.cpp")
+SOURCE = Path(__file__).with_name("kernels.cpp")
 FLAGS = ("-O3", "-march=native", "-fopenmp")
 
 
@@ -84,23 +89,24 @@ def _build(name: str, target: Path) -> None:
 
 
 @functools.cache
-def _load() -> Callable | None:
-    """``torch.ops.vdgns_edges.block``, or None (kernel off, or it could not be built/loaded)."""
+def _load() -> object | None:
+    """``torch.ops.vdgns`` with the kernels, or None (turned off, or not built/loaded)."""
     if os.environ.get("VDGNS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
-    name = f"vdgns_edges_{kernel_key()}"
+    name = f"vdgns_kernels_{kernel_key()}"
     target = cache_dir() / f"{name}.so"
     try:
         if target.exists():
             torch.ops.load_library(str(target))
         else:
             _build(name, target)
-        return torch.ops.vdgns_edges.block
+        return torch.ops.vdgns
     except Exception as exc:  # noqa: BLE001 - any build failure falls back to the torch path
         warnings.warn(
-            f"vdgns: the compiled edge kernel is unavailable ({type(exc).__name__}: "
-            f"{str(exc).strip().splitlines()[-1] if str(exc).strip() else exc!r}); rollouts and "
-            f"evaluation use the torch path (the same numbers, slower). It needs a C++ compiler, "
+            f"vdgns: the compiled kernels are unavailable ({type(exc).__name__}: "
+            f"{str(exc).strip().splitlines()[-1] if str(exc).strip() else exc!r}); rollouts, "
+            "evaluation and the motion maps use the torch paths (the same numbers, slower). It "
+            "needs a C++ compiler, "
             f"ninja (pip install ninja) and a writable cache directory ({cache_dir()}, set "
             "VDGNS_CACHE to move it); set VDGNS_KERNEL=0 to silence this.",
             RuntimeWarning,
@@ -120,4 +126,14 @@ def edge_block() -> Callable | None:
     to ``store[e]`` when ``store`` is given (it may be ``src`` itself); returns the ``(N, H)``
     sums of ``h_e`` at the receivers. float32, contiguous; ``H`` 16..128 in steps of 16.
     """
-    return _load()
+    ops = _load()
+    return None if ops is None else ops.edge_block
+
+
+def motion_maps() -> Callable | None:
+    """The compiled motion-map op, or None: ``op(video, threshold, pool) -> maps`` for a
+    contiguous uint8 ``(B, F, H, W, C)`` video, an integer ``threshold`` (a change counts when it
+    is larger) and a ``pool`` that divides H and W; ``(B, F, H / pool, W / pool)`` float32, the
+    share of each block's pixels where a channel changed since the previous frame (0 at the first)."""
+    ops = _load()
+    return None if ops is None else ops.motion_maps

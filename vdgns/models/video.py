@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from vdgns.models import kernels
 from vdgns.models.mlp import MLP
 from vdgns.models.video_sparse import first_layer
 
@@ -32,7 +33,11 @@ INPUTS = ("frames", "differences", "both", "motion")
 
 
 def motion_maps(
-    video: Tensor, threshold: float, pool: int = 1, dtype: torch.dtype = torch.float32
+    video: Tensor,
+    threshold: float,
+    pool: int = 1,
+    dtype: torch.dtype = torch.float32,
+    kernel: bool = True,
 ) -> Tensor:
     """``(B, F, H / pool, W / pool)`` motion maps of ``(B, F, H, W, C)`` videos: the share of
     each ``pool x pool`` pixel block where any colour channel changed by more than ``threshold``
@@ -44,9 +49,18 @@ def motion_maps(
     over the video: a uint8 ``|a - b|`` is ``max(a, b) - min(a, b)`` over each video's frames as
     flat byte rows (no int16 copy), the channels fold by an elementwise maximum, the comparison
     is against an integer (``d > t`` is ``d > floor(t)`` for integer ``d``) and the blocks are
-    summed as bytes before anything becomes float.
+    summed as bytes before anything becomes float. With ``kernel`` (the default) a uint8 video on
+    the CPU goes through the compiled kernel (:func:`vdgns.models.kernels.motion_maps`, one read of
+    the bytes, the same maps) where it builds.
     """
+    if not 0 <= threshold < 1:
+        raise ValueError(f"motion_maps: threshold must be in [0, 1) (pixel units), got {threshold}")
     batch, frames, height, width, channels = video.shape
+    if kernel and video.dtype == torch.uint8 and video.device.type == "cpu":
+        op = kernels.motion_maps()
+        if op is not None and pool < 256 and height % pool == 0 and width % pool == 0:
+            maps = op(video.contiguous(), math.floor(threshold * 255.0), pool)
+            return maps if dtype == torch.float32 else maps.to(dtype)
     flat = video.reshape(batch, frames, -1)
     a, b = flat[:, 1:], flat[:, :-1]
     if video.dtype == torch.uint8:
@@ -141,6 +155,11 @@ class VideoEncoder(nn.Module):
             )
         self.frame_shape = (int(height), int(width), int(channels))
         self.inputs, self.pool = inputs, int(pool)
+        if not 0 <= motion_threshold < 1:
+            raise ValueError(
+                "VideoEncoder: motion_threshold must be in [0, 1) (pixel units), got "
+                f"{motion_threshold}"
+            )
         self.motion_threshold = float(motion_threshold)
         frame_layers = [int(s) for s in frame_layers]
         c = {"both": 2 * channels, "motion": 1}.get(inputs, channels)

@@ -1,5 +1,7 @@
-// One message-passing block's edge work in one pass over the edges, for inference on the CPU.
+// Compiled CPU kernels of vdgns (vdgns/models/kernels.py builds and loads them), where eager
+// torch makes a pass over memory per op and one fused pass does the same work.
 //
+// edge_block: one message-passing block's edge work, for inference.
 // For the factored processor of vdgns.models.factored (a tanh edge MLP with one hidden layer,
 // its last linear layer folded into the next consumer), a block's edges need
 //
@@ -7,13 +9,15 @@
 //
 // where x_e is the previous block's hidden edge latent (or, for the first block, the edge
 // encoder's hidden layer tanh(W0 a_e + b0) of the raw edge attributes a_e) and S, R are the
-// per-node sender and receiver projections. Eager torch makes a pass over the edges for every
-// one of those ops; here each tile of edges is gathered, multiplied, squashed, stored and summed
-// while it sits in registers. Edges must be sorted by receiver: threads take disjoint ranges of
-// receivers, so the sums need no atomics.
+// per-node sender and receiver projections. Each tile of edges is gathered, multiplied,
+// squashed, stored and summed while it sits in registers. Edges must be sorted by receiver:
+// threads take disjoint ranges of receivers, so the sums need no atomics.
+//
+// motion_maps: the video encoder's pooled motion maps (vdgns.models.video.motion_maps) of
+// uint8 videos, reading each frame's bytes once.
 //
 // Vectors use the compiler's generic vector types (GCC and Clang lower them to the machine's
-// SIMD width: AVX-512, AVX2, NEON); widths are multiples of 16 floats.
+// SIMD width: AVX-512, AVX2, NEON); edge widths are multiples of 16 floats.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -22,6 +26,7 @@
 #include <algorithm>
 #include <cstring>
 #include <functional>
+#include <vector>
 
 namespace {
 
@@ -131,7 +136,7 @@ void run_block(const Block& b, const int64_t* crow, int64_t n_nodes) {
 void check(const at::Tensor& t, const char* name, int64_t dim, at::ScalarType type) {
   TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == type && t.dim() == dim &&
                   t.is_contiguous(),
-              "vdgns edge kernel: ", name, " must be a contiguous CPU tensor of ", dim,
+              "vdgns kernel: ", name, " must be a contiguous CPU tensor of ", dim,
               " dimension(s) and type ", type, ", got ", t.scalar_type(), " ", t.sizes());
 }
 
@@ -200,11 +205,92 @@ at::Tensor edge_block(const at::Tensor& sender, const at::Tensor& receiver, cons
   return summed;
 }
 
+// Motion maps of a uint8 (B, F, H, W, C) video: out[b, f, i, j] is the share of the pixels of
+// block (i, j) (pool x pool) where some channel changed by more than `threshold` (0..254) since
+// frame f - 1; 0 at f = 0. Threads take whole frames. Per pixel row, on the flat bytes (loops the
+// compiler vectorises): d = |now - before| per byte, then per byte position whether the largest
+// of the C bytes from it on exceeds the threshold (at a pixel's first byte: whether the pixel
+// moved), summed over the block's rows; the block sums then read every pixel's first byte.
+template <int C>
+void motion_frame(const uint8_t* __restrict__ now, const uint8_t* __restrict__ before,
+                  float* __restrict__ out, int64_t height, int64_t width, int64_t channels,
+                  int64_t pool, uint8_t threshold, uint8_t* __restrict__ d,
+                  uint8_t* __restrict__ acc) {
+  const int64_t c = C > 0 ? C : channels, w = width / pool, row = width * c;
+  const float area = static_cast<float>(pool * pool);
+  for (int64_t k = row; k < row + c; ++k) d[k] = 0;  // padding read by the last pixel
+  for (int64_t by = 0; by < height / pool; ++by) {
+    std::fill(acc, acc + row, uint8_t(0));
+    for (int64_t y = by * pool; y < (by + 1) * pool; ++y) {
+      const uint8_t* p = now + y * row;
+      const uint8_t* q = before + y * row;
+      for (int64_t j = 0; j < row; ++j) {
+        const uint8_t a = p[j], b = q[j];
+        d[j] = static_cast<uint8_t>(std::max(a, b) - std::min(a, b));
+      }
+      if constexpr (C == 3) {  // written out, so the compiler vectorises it
+        for (int64_t j = 0; j < row; ++j) {
+          const uint8_t largest = std::max(d[j], std::max(d[j + 1], d[j + 2]));
+          acc[j] = static_cast<uint8_t>(acc[j] + (largest > threshold));
+        }
+      } else {
+        for (int64_t j = 0; j < row; ++j) {
+          uint8_t largest = d[j];
+          for (int64_t k = 1; k < c; ++k) largest = std::max(largest, d[j + k]);
+          acc[j] = static_cast<uint8_t>(acc[j] + (largest > threshold));
+        }
+      }
+    }
+    float* dest = out + by * w;
+    for (int64_t bx = 0; bx < w; ++bx) {
+      int32_t sum = 0;
+      for (int64_t x = bx * pool; x < (bx + 1) * pool; ++x) sum += acc[x * c];
+      dest[bx] = static_cast<float>(sum) / area;
+    }
+  }
+}
+
+at::Tensor motion_maps(const at::Tensor& video, int64_t threshold, int64_t pool) {
+  check(video, "video", 5, at::kByte);
+  const int64_t batch = video.size(0), frames = video.size(1), height = video.size(2),
+                width = video.size(3), channels = video.size(4);
+  TORCH_CHECK(pool >= 1 && height % pool == 0 && width % pool == 0,
+              "vdgns motion maps: pool ", pool, " does not divide the ", height, " x ", width,
+              " frames");
+  const int64_t h = height / pool, w = width / pool, frame = height * width * channels;
+  at::Tensor out = at::zeros({batch, frames, h, w}, video.options().dtype(at::kFloat));
+  if (frames < 2) return out;
+  const uint8_t* v = video.data_ptr<uint8_t>();
+  float* o = out.data_ptr<float>();
+  TORCH_CHECK(threshold >= 0 && threshold < 255 && pool < 256,
+              "vdgns motion maps: threshold ", threshold, " not in 0..254 or pool ", pool,
+              " over 255");
+  const uint8_t t = static_cast<uint8_t>(threshold);
+  at::parallel_for(0, batch * (frames - 1), 8, [&](int64_t i0, int64_t i1) {
+    std::vector<uint8_t> moved(width * channels + channels), counts(width * channels);
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t b = i / (frames - 1), f = i % (frames - 1) + 1;
+      const uint8_t* now = v + (b * frames + f) * frame;
+      float* dest = o + (b * frames + f) * h * w;
+      if (channels == 3) {
+        motion_frame<3>(now, now - frame, dest, height, width, channels, pool, t, moved.data(),
+                        counts.data());
+      } else {
+        motion_frame<0>(now, now - frame, dest, height, width, channels, pool, t, moved.data(),
+                        counts.data());
+      }
+    }
+  });
+  return out;
+}
+
 }  // namespace
 
-TORCH_LIBRARY(vdgns_edges, m) {
-  m.def("block(Tensor sender, Tensor receiver, Tensor src, Tensor product, Tensor? pre_weight, "
-        "Tensor? pre_bias, Tensor senders, Tensor receivers, Tensor crow, Tensor(a!)? store) -> "
-        "Tensor");
-  m.impl("block", c10::DispatchKey::CPU, &edge_block);
+TORCH_LIBRARY(vdgns, m) {
+  m.def("edge_block(Tensor sender, Tensor receiver, Tensor src, Tensor product, "
+        "Tensor? pre_weight, Tensor? pre_bias, Tensor senders, Tensor receivers, Tensor crow, "
+        "Tensor(a!)? store) -> Tensor");
+  m.impl("edge_block", c10::DispatchKey::CPU, &edge_block);
+  m.def("motion_maps(Tensor video, int threshold, int pool) -> Tensor");
+  m.impl("motion_maps", c10::DispatchKey::CPU, &motion_maps);
 }
