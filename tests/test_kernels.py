@@ -269,3 +269,30 @@ def test_build_is_shared_atomic_and_falls_back(op, tmp_path: Path) -> None:
     assert off.startswith("op False warned False")
     sums = {float(r.split()[-1]) for r in (again, fallback, off)}
     assert max(sums) - min(sums) < 1e-4, sums
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_neighbours_equal_brute_force(op, dim: int, dtype: torch.dtype) -> None:
+    """The compiled cell list itself (not the tree it falls back to) gives the dense search's
+    edges in its order: graphs of ~130 particles in an unsorted batch (senders ordered by a
+    bitmap), one graph of 6000 (by a sort), duplicates, pairs at exactly r, without self-loops."""
+    from vdgns.data.neighbors import radius_graph
+
+    search = kernels.radius_graph()
+    assert search is not None
+    g = torch.Generator().manual_seed(dim)
+    r = 0.12
+    pos = torch.rand(900, dim, generator=g, dtype=torch.float64).to(dtype)
+    pos[10] = pos[11]  # coincident
+    pos[20] = pos[21]
+    pos[20, 0] += r  # at exactly r in float64 (rounded in float32)
+    batch = torch.randint(0, 7, (900,), generator=g)
+    for loop in (True, False):
+        expected = radius_graph(pos, r, batch, loop=loop, method="brute")
+        assert torch.equal(search(pos, r, batch, loop), expected)
+    big = torch.rand(6000, dim, generator=g, dtype=torch.float64).to(dtype) * 3
+    expected = radius_graph(big, r, None, loop=True, method="brute")
+    assert torch.equal(search(big, r, None, True), expected)
+    with pytest.raises(RuntimeError, match=r"\(N, 1..3\) float"):
+        search(torch.zeros(5, 4), r, None, True)

@@ -7,7 +7,7 @@ import torch
 
 from vdgns.data.neighbors import METHODS, radius_graph
 
-FAST = ["kdtree", "cells", "auto"]
+FAST = ["compiled", "kdtree", "cells", "auto"]
 
 
 def _edge_set(edge_index: torch.Tensor) -> set[tuple[int, int]]:

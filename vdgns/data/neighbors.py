@@ -3,16 +3,18 @@
 The GNS connects every pair of particles of the same graph closer than the connectivity radius
 ``R`` (the paper: ``R = 0.12``, 12 % of the box width, self-loops included). PyG's own
 :func:`torch_geometric.nn.radius_graph` needs ``torch-cluster``; this module needs only torch and
-scipy and offers three interchangeable back ends that return *identical* edge sets in an
+scipy and offers four interchangeable back ends that return *identical* edge sets in an
 identical order:
 
+* ``"compiled"``: a cell list in C++ (:mod:`vdgns.models.kernels`, built once per machine), CPU,
+  up to three dimensions; where it cannot be built, the tree below;
 * ``"kdtree"``: :class:`scipy.spatial.cKDTree` on the CPU, one tree for the whole batch (each
   graph shifted far apart along the first axis so that no two graphs can meet);
 * ``"cells"``: a cell list in pure, vectorised torch (sorting + :func:`torch.searchsorted`), so
   it runs on the GPU; memory is bounded by expanding candidate pairs in chunks;
 * ``"brute"``: a dense ``(N, N)`` distance matrix, for tests and tiny graphs.
 
-The tree and the cell list only collect *candidate* pairs (a superset of the answer, found with a
+The trees and the cell lists only collect *candidate* pairs (a superset of the answer, found with a
 slightly enlarged radius); every back end then decides with the same exact test,
 :func:`_distance` ``< r``, so pairs within rounding of ``r`` are decided alike by all three.
 """
@@ -25,7 +27,7 @@ from torch import Tensor
 
 __all__ = ["METHODS", "radius_graph"]
 
-METHODS = ("auto", "kdtree", "cells", "brute")
+METHODS = ("auto", "compiled", "kdtree", "cells", "brute")
 
 # Relative slack of the candidate search (tree radius, cell size). Candidates are filtered by the
 # exact test afterwards, so the slack only adds a few candidates and never an edge.
@@ -57,9 +59,11 @@ def radius_graph(
         batch: ``(N,)`` integer graph index of every particle (any order; gaps, i.e. empty
             graphs, allowed); ``None`` means a single graph.
         loop: include the self-loops ``i -> i``.
-        method: ``"kdtree"`` (scipy, CPU; a CUDA input makes a round trip to the host),
+        method: ``"compiled"`` (C++ cell list, CPU, ``D <= 3``; ``"kdtree"`` where it cannot
+            be built), ``"kdtree"`` (scipy, CPU; a CUDA input makes a round trip to the host),
             ``"cells"`` (torch cell list, any device), ``"brute"`` (dense, ``O(N^2)`` memory)
-            or ``"auto"``: ``"kdtree"`` for CPU tensors, ``"cells"`` otherwise.
+            or ``"auto"``: ``"compiled"`` for CPU tensors of ``D <= 3``, ``"kdtree"`` for other
+            CPU tensors, ``"cells"`` otherwise.
 
     Returns:
         ``(2, E)`` long ``edge_index`` on ``pos.device``: row 0 the senders, row 1 the
@@ -75,9 +79,14 @@ def radius_graph(
     """
     batch = _check_inputs(pos, r, batch, method)
     if method == "auto":
-        method = "kdtree" if pos.device.type == "cpu" else "cells"
+        method = "compiled" if pos.device.type == "cpu" else "cells"
     if pos.shape[0] == 0:
         return torch.empty(2, 0, dtype=torch.long, device=pos.device)
+    if method == "compiled":
+        edges = _compiled(pos, r, batch, loop)
+        if edges is not None:
+            return edges
+        method = "kdtree"
     if method == "brute":
         return _brute(pos, r, batch, loop)
     if method == "kdtree":
@@ -151,6 +160,27 @@ def _brute(pos: Tensor, r: float, batch: Tensor | None, loop: bool) -> Tensor:
         mask.fill_diagonal_(False)
     receivers, senders = mask.nonzero(as_tuple=True)  # row-major: sorted by receiver, sender
     return torch.stack([senders, receivers])
+
+
+def _compiled(pos: Tensor, r: float, batch: Tensor | None, loop: bool) -> Tensor | None:
+    """Edges from the C++ cell list of :mod:`vdgns.models.kernels` (cells of side
+    ``r (1 + slack)``, the exact test of :func:`_distance`, each receiver's senders in order);
+    None where it does not serve (not on the CPU, ``D > 3``, a dtype other than float32/64, or
+    the kernels unavailable)."""
+    from vdgns.models import kernels
+
+    if (
+        pos.device.type != "cpu"
+        or pos.shape[1] > 3
+        or pos.dtype not in (torch.float32, torch.float64)
+    ):
+        return None
+    op = kernels.radius_graph()
+    if op is None:
+        return None
+    return op(
+        pos.detach().contiguous(), float(r), None if batch is None else batch.contiguous(), loop
+    )
 
 
 def _kdtree(pos: Tensor, r: float, batch: Tensor | None, loop: bool) -> Tensor:

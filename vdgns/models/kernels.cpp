@@ -24,6 +24,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <array>
+#include <cmath>
 #include <cstring>
 #include <functional>
 #include <vector>
@@ -284,9 +286,174 @@ at::Tensor motion_maps(const at::Tensor& video, int64_t threshold, int64_t pool)
   return out;
 }
 
+// Fixed-radius neighbours (vdgns.data.neighbors.radius_graph, method "compiled"): a cell list
+// of side r (1 + slack), each receiver's candidates from its 3^D neighbouring cells, the same
+// exact test as the torch back ends (the squared differences summed coordinate by coordinate in
+// T, rounded at every step: no fused multiply-add here, then sqrt, then < r cast to T), and each
+// receiver's senders sorted. Threads take ranges of receivers.
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+
+template <typename T, int D>
+inline bool within(const T* a, const T* b, T r) {
+  T sq = 0;
+  for (int d = 0; d < D; ++d) {
+    const T diff = a[d] - b[d];
+    const T term = diff * diff;
+    sq = d == 0 ? term : sq + term;
+  }
+  return std::sqrt(sq) < r;
+}
+
+template <typename T, int D>
+at::Tensor neighbours(const at::Tensor& pos, double r, const std::optional<at::Tensor>& batch,
+                      bool loop) {
+  const int64_t n = pos.size(0);
+  const T* x = pos.data_ptr<T>();
+  const int64_t* graph = batch.has_value() ? batch->data_ptr<int64_t>() : nullptr;
+  const double side = r * (1.0 + 1e-5);
+  double origin[D];
+  for (int d = 0; d < D; ++d) origin[d] = static_cast<double>(x[d]);
+  for (int64_t i = 1; i < n; ++i)
+    for (int d = 0; d < D; ++d) origin[d] = std::min(origin[d], static_cast<double>(x[i * D + d]));
+  using Key = std::array<int64_t, D + 1>;  // (graph, cell_0, ..., cell_{D-1})
+  std::vector<Key> key(n);
+  for (int64_t i = 0; i < n; ++i) {
+    key[i][0] = graph == nullptr ? 0 : graph[i];
+    for (int d = 0; d < D; ++d)
+      key[i][d + 1] = static_cast<int64_t>(
+          std::floor((static_cast<double>(x[i * D + d]) - origin[d]) / side));
+  }
+  std::vector<int64_t> order(n);
+  for (int64_t i = 0; i < n; ++i) order[i] = i;
+  std::sort(order.begin(), order.end(), [&](int64_t a, int64_t b) {
+    return key[a] != key[b] ? key[a] < key[b] : a < b;
+  });
+  std::vector<Key> cells;  // the occupied cells, sorted; cell c holds order[start[c] .. start[c + 1])
+  std::vector<int64_t> start, cell_of(n);
+  for (int64_t k = 0; k < n; ++k) {
+    const int64_t i = order[k];
+    if (cells.empty() || cells.back() != key[i]) {
+      cells.push_back(key[i]);
+      start.push_back(k);
+    }
+    cell_of[i] = static_cast<int64_t>(cells.size()) - 1;
+  }
+  start.push_back(n);
+  const int64_t n_cells = static_cast<int64_t>(cells.size());
+  int64_t n_offsets = 1;
+  for (int d = 0; d < D; ++d) n_offsets *= 3;
+  std::vector<int64_t> around(n_cells * n_offsets, -1);  // neighbouring occupied cells, or -1
+  at::parallel_for(0, n_cells, 256, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c) {
+      for (int64_t o = 0; o < n_offsets; ++o) {
+        Key probe = cells[c];
+        int64_t rest = o;
+        for (int d = 0; d < D; ++d) {
+          probe[d + 1] += rest % 3 - 1;
+          rest /= 3;
+        }
+        auto it = std::lower_bound(cells.begin(), cells.end(), probe);
+        if (it != cells.end() && *it == probe) around[c * n_offsets + o] = it - cells.begin();
+      }
+    }
+  });
+  std::vector<T> sorted_x(n * D);  // positions in cell order: each cell's candidates contiguous
+  for (int64_t k = 0; k < n; ++k)
+    for (int d = 0; d < D; ++d) sorted_x[k * D + d] = x[order[k] * D + d];
+  const T rt = static_cast<T>(r);
+  const int64_t n_chunks = std::max<int64_t>(1, std::min<int64_t>(n / 512, 256));
+  std::vector<std::vector<int64_t>> found(n_chunks), counts(n_chunks);
+  at::parallel_for(0, n_chunks, 1, [&](int64_t k0, int64_t k1) {
+    std::vector<int64_t> hits;
+    std::vector<uint64_t> bits;
+    for (int64_t k = k0; k < k1; ++k) {
+      const int64_t i0 = n * k / n_chunks, i1 = n * (k + 1) / n_chunks;
+      std::vector<int64_t>& out = found[k];
+      counts[k].resize(i1 - i0);
+      for (int64_t i = i0; i < i1; ++i) {
+        const int64_t* near = around.data() + cell_of[i] * n_offsets;
+        int64_t candidates = 0;
+        for (int64_t o = 0; o < n_offsets; ++o)
+          if (near[o] >= 0) candidates += start[near[o] + 1] - start[near[o]];
+        hits.resize(candidates);
+        int64_t count = 0, lo = n, hi = -1;
+        T xi[D];
+        for (int d = 0; d < D; ++d) xi[d] = x[i * D + d];
+        for (int64_t o = 0; o < n_offsets; ++o) {
+          if (near[o] < 0) continue;
+          for (int64_t m = start[near[o]]; m < start[near[o] + 1]; ++m) {
+            const int64_t j = order[m];
+            const bool keep = within<T, D>(xi, sorted_x.data() + m * D, rt) && (loop || j != i);
+            hits[count] = j;  // written always, kept when counted (no branch)
+            count += keep;
+          }
+        }
+        for (int64_t c = 0; c < count; ++c) {
+          lo = std::min(lo, hits[c]);
+          hi = std::max(hi, hits[c]);
+        }
+        if (count > 0 && hi - lo < 4096) {  // a bitmap over lo..hi gives the senders in order
+          const int64_t words = (hi - lo) / 64 + 1;
+          bits.assign(words, 0);
+          for (int64_t c = 0; c < count; ++c)
+            bits[(hits[c] - lo) >> 6] |= uint64_t(1) << ((hits[c] - lo) & 63);
+          for (int64_t w = 0; w < words; ++w)
+            for (uint64_t word = bits[w]; word != 0; word &= word - 1)
+              out.push_back(lo + w * 64 + __builtin_ctzll(word));
+        } else {
+          std::sort(hits.begin(), hits.begin() + count);
+          out.insert(out.end(), hits.begin(), hits.begin() + count);
+        }
+        counts[k][i - i0] = count;
+      }
+    }
+  });
+  std::vector<int64_t> offset(n_chunks + 1, 0);
+  for (int64_t k = 0; k < n_chunks; ++k) offset[k + 1] = offset[k] + found[k].size();
+  at::Tensor edges = at::empty({2, offset[n_chunks]}, pos.options().dtype(at::kLong));
+  int64_t* senders = edges.data_ptr<int64_t>();
+  int64_t* receivers = senders + offset[n_chunks];
+  at::parallel_for(0, n_chunks, 1, [&](int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      std::copy(found[k].begin(), found[k].end(), senders + offset[k]);
+      int64_t e = offset[k];
+      const int64_t i0 = n * k / n_chunks;
+      for (size_t i = 0; i < counts[k].size(); ++i)
+        for (int64_t c = 0; c < counts[k][i]; ++c) receivers[e++] = i0 + static_cast<int64_t>(i);
+    }
+  });
+  return edges;
+}
+
+#pragma GCC pop_options
+
+at::Tensor radius_graph(const at::Tensor& pos, double r, const std::optional<at::Tensor>& batch,
+                        bool loop) {
+  TORCH_CHECK(pos.device().is_cpu() && pos.dim() == 2 && pos.is_contiguous() &&
+                  pos.size(1) >= 1 && pos.size(1) <= 3 &&
+                  (pos.scalar_type() == at::kFloat || pos.scalar_type() == at::kDouble),
+              "vdgns radius graph: pos must be a contiguous (N, 1..3) float CPU tensor, got ",
+              pos.scalar_type(), " ", pos.sizes());
+  TORCH_CHECK(r > 0, "vdgns radius graph: r must be > 0");
+  if (batch.has_value()) check(*batch, "batch", 1, at::kLong);
+  if (pos.size(0) == 0) return at::empty({2, 0}, pos.options().dtype(at::kLong));
+  const bool single = pos.scalar_type() == at::kFloat;
+  switch (pos.size(1)) {
+    case 1: return single ? neighbours<float, 1>(pos, r, batch, loop)
+                          : neighbours<double, 1>(pos, r, batch, loop);
+    case 2: return single ? neighbours<float, 2>(pos, r, batch, loop)
+                          : neighbours<double, 2>(pos, r, batch, loop);
+    default: return single ? neighbours<float, 3>(pos, r, batch, loop)
+                           : neighbours<double, 3>(pos, r, batch, loop);
+  }
+}
+
 }  // namespace
 
 TORCH_LIBRARY(vdgns, m) {
+  m.def("radius_graph(Tensor pos, float r, Tensor? batch, bool loop) -> Tensor");
+  m.impl("radius_graph", c10::DispatchKey::CPU, &radius_graph);
   m.def("edge_block(Tensor sender, Tensor receiver, Tensor src, Tensor product, "
         "Tensor? pre_weight, Tensor? pre_bias, Tensor senders, Tensor receivers, Tensor crow, "
         "Tensor(a!)? store) -> Tensor");

@@ -8,8 +8,11 @@
 * :func:`motion_maps`: the default video encoder's motion maps of uint8 videos
   (:func:`vdgns.models.video.motion_maps`) in one read of the video bytes: the same numbers
   exactly.
+* :func:`radius_graph`: the particle graph's fixed-radius neighbours as a cell list
+  (:func:`vdgns.data.neighbors.radius_graph`, method ``"compiled"``): the same edges in the same
+  order as the other back ends.
 
-``tests/test_kernels.py`` compares both with the torch paths.
+``tests/test_kernels.py`` compares each with the torch paths.
 
 The kernels are compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler and
 ``ninja`` are needed; both come with most Linux systems, ``pip install ninja`` otherwise), for this
@@ -35,7 +38,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "edge_block", "kernel_key", "motion_maps"]
+__all__ = ["cache_dir", "edge_block", "kernel_key", "motion_maps", "radius_graph"]
 
 SOURCE = Path(__file__).with_name("kernels.cpp")
 FLAGS = ("-O3", "-march=native", "-fopenmp")
@@ -137,3 +140,11 @@ def motion_maps() -> Callable | None:
     share of each block's pixels where a channel changed since the previous frame (0 at the first)."""
     ops = _load()
     return None if ops is None else ops.motion_maps
+
+
+def radius_graph() -> Callable | None:
+    """The compiled neighbour search, or None: ``op(pos, r, batch, loop) -> edge_index`` for a
+    contiguous ``(N, D)`` float32/float64 CPU tensor with ``D <= 3``, ``batch`` ``(N,)`` long or
+    None; the ``(2, E)`` edges of :func:`vdgns.data.neighbors.radius_graph`, bit for bit."""
+    ops = _load()
+    return None if ops is None else ops.radius_graph
