@@ -4,6 +4,7 @@ hand-made first step, divergence counted, the linearity matrix, the noise study.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 
 import numpy as np
@@ -143,6 +144,25 @@ def test_state_studies_equal_the_reference_path(name, models, dm):
     # (the baseline's one-hot of each state's class is the sand one-hot the sweep feeds it)
     ref, _ = _reference_mse(model, dm, sweep_ds, states, videos, sweep_table, None, 0, max_nodes)
     np.testing.assert_allclose(sweep.mse, ref, rtol=1e-6)
+
+
+def test_studies_through_the_compiled_kernels_equal_the_torch_paths(models, dm):
+    """One-step MSE, noise and rollouts of VDGNS with the compiled kernels (edge kernel, motion
+    maps, neighbour search; the default where they build) and with the torch paths only: the
+    same numbers to float tolerance."""
+    from vdgns.models import kernels
+
+    if kernels.edge_block() is None:
+        pytest.skip("the compiled kernels are unavailable here")
+    model = models["vdgns"]
+    out = {}
+    for name, context in (("kernels", contextlib.nullcontext), ("torch", kernels.disabled)):
+        with context():
+            one = studies.one_step(model, dm, state_stride=20, max_nodes=400)
+            roll = studies.rollouts(model, dm, steps=12, keep=0)
+        out[name] = (one.mse, roll.curves)
+    np.testing.assert_allclose(out["kernels"][0], out["torch"][0], rtol=1e-5)
+    np.testing.assert_allclose(out["kernels"][1], out["torch"][1], rtol=1e-4, atol=1e-6)
 
 
 def test_rollout_curves_equal_the_serial_assignment(models, dm):

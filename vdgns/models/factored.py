@@ -25,6 +25,10 @@ over one run while it sits in the core's cache, and no ``(E, H)`` tensor but the
 latents that the next block reads is allocated. Inside :func:`reuse_buffers` (a rollout's steps)
 even that one is kept from call to call. The same numbers up to rounding (``tests/test_models.py``,
 ``tests/test_rollout.py``).
+
+Faster still, where the compiled kernels build (:mod:`vdgns.models.kernels`; ``GNS.kernel``), a
+:func:`fusable` model (the paper's) without gradients on the CPU runs each block's edges in one
+C++ pass (:func:`_process_fused`), for any graph whose edges are sorted by receiver.
 """
 
 from __future__ import annotations

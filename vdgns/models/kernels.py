@@ -26,6 +26,8 @@ warning saying why; ``VDGNS_KERNEL=0`` turns the kernels off.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import hashlib
 import os
@@ -33,15 +35,34 @@ import platform
 import shutil
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "edge_block", "kernel_key", "motion_maps", "radius_graph"]
+__all__ = ["cache_dir", "disabled", "edge_block", "kernel_key", "motion_maps", "radius_graph"]
 
 SOURCE = Path(__file__).with_name("kernels.cpp")
 FLAGS = ("-O3", "-march=native", "-fopenmp")
+
+
+#: set inside :func:`disabled`
+_OFF: contextvars.ContextVar[bool] = contextvars.ContextVar("vdgns_kernels_off", default=False)
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Inside, every kernel is reported unavailable, so everything takes the torch paths (to
+    compare the two, or to time them)."""
+    token = _OFF.set(True)
+    try:
+        yield
+    finally:
+        _OFF.reset(token)
+
+
+def _ops() -> object | None:
+    return None if _OFF.get() else _load()
 
 
 def cache_dir() -> Path:
@@ -129,7 +150,7 @@ def edge_block() -> Callable | None:
     to ``store[e]`` when ``store`` is given (it may be ``src`` itself); returns the ``(N, H)``
     sums of ``h_e`` at the receivers. float32, contiguous; ``H`` 16..128 in steps of 16.
     """
-    ops = _load()
+    ops = _ops()
     return None if ops is None else ops.edge_block
 
 
@@ -138,7 +159,7 @@ def motion_maps() -> Callable | None:
     contiguous uint8 ``(B, F, H, W, C)`` video, an integer ``threshold`` (a change counts when it
     is larger) and a ``pool`` that divides H and W; ``(B, F, H / pool, W / pool)`` float32, the
     share of each block's pixels where a channel changed since the previous frame (0 at the first)."""
-    ops = _load()
+    ops = _ops()
     return None if ops is None else ops.motion_maps
 
 
@@ -146,5 +167,5 @@ def radius_graph() -> Callable | None:
     """The compiled neighbour search, or None: ``op(pos, r, batch, loop) -> edge_index`` for a
     contiguous ``(N, D)`` float32/float64 CPU tensor with ``D <= 3``, ``batch`` ``(N,)`` long or
     None; the ``(2, E)`` edges of :func:`vdgns.data.neighbors.radius_graph`, bit for bit."""
-    ops = _load()
+    ops = _ops()
     return None if ops is None else ops.radius_graph
