@@ -805,7 +805,7 @@ def forward_ops(model, window: torch.Tensor, batch: torch.Tensor, enc: torch.Ten
             model.predict_acceleration(graph, enc)
     ops: dict[str, float] = {}
     for ev in prof.events():
-        if ev.name.startswith(("aten::", "vdgns_edges::")):
+        if ev.name.startswith(("aten::", "vdgns::")):
             ops[ev.name] = ops.get(ev.name, 0.0) + ev.self_cpu_time_total / 1e6
     top = dict(sorted(ops.items(), key=lambda kv: -kv[1])[:6])
     top["other ops"] = sum(ops.values()) - sum(top.values())
