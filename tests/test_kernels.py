@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -296,3 +297,63 @@ def test_compiled_neighbours_equal_brute_force(op, dim: int, dtype: torch.dtype)
     assert torch.equal(search(big, r, None, True), expected)
     with pytest.raises(RuntimeError, match=r"\(N, 1..3\) float"):
         search(torch.zeros(5, 4), r, None, True)
+
+
+def test_compiled_w1_curves_equal_the_exact_solvers(op, dm) -> None:
+    """The warm-started assignment in C++ gives the W1 of scipy's assignment and POT's simplex at
+    every frame: test trajectories of the tiny data set against themselves lagged and jittered
+    (a drifting prediction), random sets with coincident points, one particle, 1 and 3
+    dimensions, identical sets; a diverged frame is inf and the frames after it stay exact."""
+    from vdgns.evaluation import metrics
+
+    solve = kernels.w1_curves()
+    assert solve is not None
+    rng = np.random.default_rng(0)
+    ds = dm.dataset("test")
+    pairs = []
+    for k in range(min(4, len(ds.material_index))):
+        p = ds.read_positions(k, slice(None)).astype(np.float64)
+        lag = 3 + k
+        pairs.append((p[:-lag], p[lag:] + 0.002 * rng.standard_normal(p[lag:].shape)))
+    for n, d in ((1, 2), (2, 2), (60, 1), (60, 3), (200, 2)):
+        true = rng.random((5, n, d))
+        pairs.append((true, true + 0.05 * rng.standard_normal(true.shape)))
+    dup = rng.random((4, 30, 2))
+    dup[:, 10:20] = dup[:, :10]  # coincident points: many optimal plans, one value
+    pairs.append((dup, dup[:, ::-1].copy()))
+    pairs.append((dup, dup.copy()))
+    nan = pairs[0][1].copy()
+    nan[2, 0, 0] = np.nan
+    pairs.append((pairs[0][0], nan))
+    curves = metrics.wasserstein_curves(pairs, "compiled")
+    for (t, p), got in zip(pairs, curves):
+        for f in range(len(t)):
+            if not np.isfinite(p[f]).all():
+                assert np.isinf(got[f])
+                continue
+            want = metrics.wasserstein(t[f], p[f], "assignment")
+            assert got[f] == pytest.approx(want, rel=1e-12, abs=1e-15)
+            if f % 7 == 0 and len(t[f]) > 1:
+                assert got[f] == pytest.approx(metrics.wasserstein(t[f], p[f], "emd"), rel=1e-9)
+    np.testing.assert_array_equal(curves[-2], 0.0)
+    with kernels.disabled():  # "auto" without the kernel: the per-frame solvers
+        for got, want in zip(metrics.wasserstein_curves(pairs[:3]), curves[:3]):
+            np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_compiled_w1_refuses_what_it_cannot_solve(op) -> None:
+    """Unequal sizes go to the simplex under "auto" and are refused under "compiled"; the op
+    itself names the shapes and types it needs."""
+    from vdgns.evaluation import metrics
+
+    rng = np.random.default_rng(1)
+    true, pred = rng.random((3, 10, 2)), rng.random((3, 12, 2))
+    want = [metrics.wasserstein(a, b, "emd") for a, b in zip(true, pred)]
+    np.testing.assert_allclose(metrics.wasserstein_curve(true, pred), want, rtol=1e-12)
+    with pytest.raises(ValueError, match="same shape"):
+        metrics.wasserstein_curve(true, pred, "compiled")
+    solve = kernels.w1_curves()
+    with pytest.raises(RuntimeError, match=r"float64 \(T, N, D\)"):
+        solve([torch.zeros(3, 10, 2)], [torch.zeros(3, 10, 2)])
+    with pytest.raises(RuntimeError, match="2 true and 1 predicted"):
+        solve([torch.zeros(3, 10, 2, dtype=torch.float64)] * 2, [torch.zeros(3, 10, 2)])

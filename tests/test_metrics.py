@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from scipy import stats
 
 from vdgns.evaluation import metrics as M
+from vdgns.models import kernels
 
 # --------------------------------------------------------------------------- Wasserstein
 
@@ -57,12 +60,14 @@ def test_wasserstein_curves_on_threads_equal_the_serial_curves() -> None:
         pairs.append((true, true + 0.1 * rng.standard_normal(true.shape)))
     pairs[1][1][4, 0, 0] = np.nan  # a diverged frame stays inf
     serial = [M.wasserstein_curve(t, p, "assignment") for t, p in pairs]
-    for workers in (1, 2, 4):
-        curves = M.wasserstein_curves(pairs, workers=workers)
-        assert len(curves) == len(pairs)
-        for got, want in zip(curves, serial):
-            np.testing.assert_allclose(got, want, rtol=1e-12)
-    assert np.isinf(curves[1][4]) and np.isfinite(curves[1][:4]).all()
+    for torch_paths in (False, True):  # the compiled solver where it is built, and without it
+        with kernels.disabled() if torch_paths else contextlib.nullcontext():
+            for workers in (1, 2, 4):
+                curves = M.wasserstein_curves(pairs, workers=workers)
+                assert len(curves) == len(pairs)
+                for got, want in zip(curves, serial):
+                    np.testing.assert_allclose(got, want, rtol=1e-12)
+                assert np.isinf(curves[1][4]) and np.isfinite(curves[1][:4]).all()
 
 
 def test_wasserstein_of_diverged_prediction_is_inf_and_curve_shape() -> None:

@@ -20,8 +20,10 @@ frames, strongly correlated, so the intervals come from a bootstrap over traject
 (:func:`bootstrap_mean_ci`, :func:`bootstrap_ratio_ci`); the Student t interval
 (:func:`ci95_halfwidth`) only where samples are independent.
 A diverged rollout (NaN/inf positions) never raises: its Wasserstein distance is ``inf`` and the
-aggregators leave it out and count it. Only numpy, scipy, scikit-learn and POT are used; POT
-(which itself imports torch when installed) is imported only when an exact EMD is needed.
+aggregators leave it out and count it. Only numpy, scipy, scikit-learn and POT are used (and,
+for the W1 curves of rollouts, the compiled solver of :mod:`vdgns.models.kernels` where it is
+built); POT (which itself imports torch when installed) is imported only when an exact EMD is
+needed.
 """
 
 from __future__ import annotations
@@ -516,17 +518,47 @@ def wasserstein(x: np.ndarray, y: np.ndarray, method: str = "auto") -> float:
     return float(ot.emd2(a, b, cost, numItermax=max(100_000, 50 * len(x) * len(y))))
 
 
+def _compiled_w1(method: str, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> Callable | None:
+    """The compiled W1 solver for ``pairs`` under ``method``, or None for the per-frame path."""
+    if method not in ("auto", "compiled"):
+        return None
+    fits = all(t.ndim == 3 and t.shape == p.shape and t.shape[1] > 0 for t, p in pairs)
+    from vdgns.models import kernels
+
+    op = kernels.w1_curves() if fits else None
+    if method == "compiled" and op is None:
+        raise ValueError(
+            "method='compiled' needs the compiled kernels (vdgns.models.kernels) and true and "
+            f"predicted rollouts of the same shape, got {[(t.shape, p.shape) for t, p in pairs]}"
+        )
+    return op
+
+
+def _w1_by_op(op: Callable, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    import torch
+
+    def f64(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
+
+    curves = op([f64(t) for t, _ in pairs], [f64(p) for _, p in pairs])
+    return [c.numpy() for c in curves]
+
+
 def wasserstein_curve(true: np.ndarray, pred: np.ndarray, method: str = "auto") -> np.ndarray:
     """Per-frame :func:`wasserstein` between ``true (T, N, D)`` and ``pred (T, M, D)`` -> ``(T,)``.
 
-    Frames where the prediction is non-finite get ``inf``.
+    Frames where the prediction is non-finite get ``inf``. ``method`` as :func:`wasserstein`,
+    or "compiled": the exact assignment of every frame in C++, each started from the previous
+    frame's dual potentials (:func:`vdgns.models.kernels.w1_curves`; needs ``N == M``). "auto"
+    takes it wherever it is built and the sizes are equal (the same values up to rounding,
+    several times faster: docs/benchmarks.md, "(d) Full evaluation of a paper run").
     """
     true, pred = np.asarray(true), np.asarray(pred)
     if true.ndim != 3 or pred.ndim != 3 or true.shape[0] != pred.shape[0]:
         raise ValueError(
             f"true and pred must be (T, N, D) with the same T, got {true.shape} and {pred.shape}"
         )
-    return np.array([wasserstein(t, p, method) for t, p in zip(true, pred)], dtype=float)
+    return wasserstein_curves([(true, pred)], method)[0]
 
 
 def wasserstein_curves(
@@ -534,15 +566,29 @@ def wasserstein_curves(
 ) -> list[np.ndarray]:
     """:func:`wasserstein_curve` of every ``(true, pred)`` pair, in order, on ``workers`` threads.
 
-    The solvers (scipy's assignment, POT's simplex) release the GIL, so the threads run on as
-    many cores; the values are those of the serial loop.
+    The compiled solver ("auto" where it is built, "compiled") runs the pairs on torch's threads
+    (``torch.get_num_threads()``); the Python solvers (scipy's assignment, POT's simplex) on
+    ``workers`` threads, as they release the GIL. The values are those of the serial loop.
     """
+    pairs = [(np.asarray(t), np.asarray(p)) for t, p in pairs]
+    op = _compiled_w1(method, pairs)
+    if op is not None:
+        return _w1_by_op(op, pairs)
+
+    def curve(tp: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        t, p = tp
+        if t.ndim != 3 or p.ndim != 3 or t.shape[0] != p.shape[0]:
+            raise ValueError(
+                f"true and pred must be (T, N, D) with the same T, got {t.shape} and {p.shape}"
+            )
+        return np.array([wasserstein(a, b, method) for a, b in zip(t, p)], dtype=float)
+
     if workers <= 1 or len(pairs) <= 1:
-        return [wasserstein_curve(t, p, method) for t, p in pairs]
+        return [curve(tp) for tp in pairs]
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda tp: wasserstein_curve(tp[0], tp[1], method), pairs))
+        return list(pool.map(curve, pairs))
 
 
 def outside_fraction_curve(pred: np.ndarray, bounds: np.ndarray) -> np.ndarray:

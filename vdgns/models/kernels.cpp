@@ -16,6 +16,17 @@
 // motion_maps: the video encoder's pooled motion maps (vdgns.models.video.motion_maps) of
 // uint8 videos, reading each frame's bytes once.
 //
+// radius_graph: fixed-radius neighbours by a cell list (vdgns.data.neighbors).
+//
+// w1_curves: the exact Wasserstein-1 distance between two equal-size particle sets at every
+// frame of a rollout (vdgns.evaluation.metrics.wasserstein_curve). Between uniform sets of the
+// same size the optimal transport plan is a permutation, so W1 is the mean cost of a min-cost
+// assignment. Each frame is solved by shortest augmenting paths on reduced costs (the Hungarian
+// method, Kuhn 1955 / Jonker and Volgenant 1987) started from the previous frame's column
+// potentials: particles move little between frames, so most rows are matched on a zero reduced
+// cost at once and only a few need an augmenting path. The value is the optimum, as from any
+// exact solver (the plan may differ where several plans have the same cost).
+//
 // Vectors use the compiler's generic vector types (GCC and Clang lower them to the machine's
 // SIMD width: AVX-512, AVX2, NEON); edge widths are multiples of 16 floats.
 
@@ -449,6 +460,145 @@ at::Tensor radius_graph(const at::Tensor& pos, double r, const std::optional<at:
   }
 }
 
+// ---------------------------------------------------------------------------- W1 of rollouts
+
+// Euclidean costs between the rows of x (n, D) and y (n, D), row-major into c (n, n).
+void costs(const double* __restrict__ x, const double* __restrict__ y, int64_t n, int64_t d,
+           double* __restrict__ c) {
+  if (d == 2) {
+    for (int64_t i = 0; i < n; ++i) {
+      const double x0 = x[2 * i], x1 = x[2 * i + 1];
+      double* row = c + i * n;
+      for (int64_t j = 0; j < n; ++j) {
+        const double a = x0 - y[2 * j], b = x1 - y[2 * j + 1];
+        row[j] = std::sqrt(a * a + b * b);
+      }
+    }
+    return;
+  }
+  for (int64_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j < n; ++j) {
+      double s = 0;
+      for (int64_t k = 0; k < d; ++k) {
+        const double a = x[i * d + k] - y[j * d + k];
+        s += a * a;
+      }
+      c[i * n + j] = std::sqrt(s);
+    }
+}
+
+// The assignments of one pair's frames, sharing the column potentials from frame to frame.
+// 1-based as in the textbook form of the method: column 0 is the virtual start of a path.
+struct Assignment {
+  int64_t n;
+  std::vector<double> c, u, v, minv;
+  std::vector<int64_t> row_of, way;  // row_of[j]: the row (1..n) on column j (1..n), 0 if free
+  std::vector<char> used;
+
+  explicit Assignment(int64_t n)
+      : n(n), c(n * n), u(n + 1), v(n + 1, 0.0), minv(n + 1), row_of(n + 1), way(n + 1),
+        used(n + 1) {}
+
+  double cost(int64_t i, int64_t j) const { return c[(i - 1) * n + (j - 1)]; }
+
+  // the optimal total cost of c, the potentials v kept for the next call
+  double solve() {
+    std::fill(row_of.begin(), row_of.end(), 0);
+    // feasible row potentials for the kept v, and every row whose best column is still free
+    // matched on it (a zero reduced cost)
+    std::vector<int64_t> open;
+    for (int64_t i = 1; i <= n; ++i) {
+      double best = INFINITY;
+      int64_t arg = 1;
+      for (int64_t j = 1; j <= n; ++j) {
+        const double r = cost(i, j) - v[j];
+        if (r < best) best = r, arg = j;
+      }
+      u[i] = best;
+      if (row_of[arg] == 0) row_of[arg] = i;
+      else open.push_back(i);
+    }
+    for (int64_t i : open) augment(i);
+    double total = 0;
+    for (int64_t j = 1; j <= n; ++j) total += cost(row_of[j], j);
+    return total;
+  }
+
+  // a shortest augmenting path from the free row i (Dijkstra on the reduced costs)
+  void augment(int64_t i) {
+    row_of[0] = i;
+    int64_t j0 = 0;
+    std::fill(minv.begin(), minv.end(), INFINITY);
+    std::fill(used.begin(), used.end(), 0);
+    do {
+      used[j0] = 1;
+      const int64_t i0 = row_of[j0];
+      double delta = INFINITY;
+      int64_t j1 = 0;
+      const double ui = u[i0];
+      const double* row = c.data() + (i0 - 1) * n - 1;
+      for (int64_t j = 1; j <= n; ++j) {
+        if (used[j]) continue;
+        const double cur = row[j] - ui - v[j];
+        if (cur < minv[j]) minv[j] = cur, way[j] = j0;
+        if (minv[j] < delta) delta = minv[j], j1 = j;
+      }
+      for (int64_t j = 0; j <= n; ++j) {
+        if (used[j]) u[row_of[j]] += delta, v[j] -= delta;
+        else minv[j] -= delta;
+      }
+      j0 = j1;
+    } while (row_of[j0] != 0);
+    do {
+      const int64_t j1 = way[j0];
+      row_of[j0] = row_of[j1];
+      j0 = j1;
+    } while (j0 != 0);
+  }
+};
+
+at::Tensor w1_curve(const at::Tensor& truth, const at::Tensor& pred) {
+  const int64_t frames = truth.size(0), n = truth.size(1), d = truth.size(2);
+  at::Tensor out = at::empty({frames}, truth.options());
+  const double* x = truth.data_ptr<double>();
+  const double* y = pred.data_ptr<double>();
+  double* w = out.data_ptr<double>();
+  Assignment a(n);
+  for (int64_t t = 0; t < frames; ++t) {
+    const double* xt = x + t * n * d;
+    const double* yt = y + t * n * d;
+    bool finite = true;
+    for (int64_t k = 0; k < n * d; ++k) finite &= std::isfinite(xt[k]) && std::isfinite(yt[k]);
+    if (!finite) {
+      w[t] = INFINITY;
+      continue;
+    }
+    costs(xt, yt, n, d, a.c.data());
+    w[t] = a.solve() / static_cast<double>(n);
+  }
+  return out;
+}
+
+std::vector<at::Tensor> w1_curves(at::TensorList truth, at::TensorList pred) {
+  TORCH_CHECK(truth.size() == pred.size(), "vdgns W1: ", truth.size(), " true and ",
+              pred.size(), " predicted rollouts");
+  for (size_t r = 0; r < truth.size(); ++r) {
+    const at::Tensor &t = truth[r], &p = pred[r];
+    TORCH_CHECK(t.device().is_cpu() && p.device().is_cpu() && t.dim() == 3 &&
+                    t.sizes() == p.sizes() && t.scalar_type() == at::kDouble &&
+                    p.scalar_type() == at::kDouble && t.is_contiguous() && p.is_contiguous() &&
+                    t.size(1) > 0 && t.size(2) > 0,
+                "vdgns W1: rollout ", r, " needs two contiguous float64 (T, N, D) CPU tensors of "
+                "the same shape with N, D > 0, got ", t.scalar_type(), " ", t.sizes(), " and ",
+                p.scalar_type(), " ", p.sizes());
+  }
+  std::vector<at::Tensor> out(truth.size());
+  at::parallel_for(0, static_cast<int64_t>(truth.size()), 1, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) out[r] = w1_curve(truth[r], pred[r]);
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(vdgns, m) {
@@ -460,4 +610,6 @@ TORCH_LIBRARY(vdgns, m) {
   m.impl("edge_block", c10::DispatchKey::CPU, &edge_block);
   m.def("motion_maps(Tensor video, int threshold, int pool) -> Tensor");
   m.impl("motion_maps", c10::DispatchKey::CPU, &motion_maps);
+  m.def("w1_curves(Tensor[] truth, Tensor[] pred) -> Tensor[]");
+  m.impl("w1_curves", c10::DispatchKey::CPU, &w1_curves);
 }

@@ -11,6 +11,9 @@
 * :func:`radius_graph`: the particle graph's fixed-radius neighbours as a cell list
   (:func:`vdgns.data.neighbors.radius_graph`, method ``"compiled"``): the same edges in the same
   order as the other back ends.
+* :func:`w1_curves`: the exact W1 of a rollout at every frame
+  (:func:`vdgns.evaluation.metrics.wasserstein_curve`), each frame's assignment started from the
+  previous frame's: the same values as the other exact solvers up to float rounding.
 
 ``tests/test_kernels.py`` compares each with the torch paths.
 
@@ -40,7 +43,15 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["cache_dir", "disabled", "edge_block", "kernel_key", "motion_maps", "radius_graph"]
+__all__ = [
+    "cache_dir",
+    "disabled",
+    "edge_block",
+    "kernel_key",
+    "motion_maps",
+    "radius_graph",
+    "w1_curves",
+]
 
 SOURCE = Path(__file__).with_name("kernels.cpp")
 FLAGS = ("-O3", "-march=native", "-fopenmp")
@@ -169,3 +180,12 @@ def radius_graph() -> Callable | None:
     None; the ``(2, E)`` edges of :func:`vdgns.data.neighbors.radius_graph`, bit for bit."""
     ops = _ops()
     return None if ops is None else ops.radius_graph
+
+
+def w1_curves() -> Callable | None:
+    """The compiled W1 curves, or None: ``op(truths, preds) -> curves`` for lists of contiguous
+    float64 ``(T, N, D)`` CPU tensors, pair by pair of the same shape; each curve ``(T,)`` holds
+    the exact W1 (uniform weights, Euclidean cost) of every frame, ``inf`` where a frame is not
+    finite. The pairs run on torch's threads."""
+    ops = _ops()
+    return None if ops is None else ops.w1_curves
