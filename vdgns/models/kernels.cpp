@@ -488,72 +488,90 @@ void costs(const double* __restrict__ x, const double* __restrict__ y, int64_t n
 }
 
 // The assignments of one pair's frames, sharing the column potentials from frame to frame.
-// 1-based as in the textbook form of the method: column 0 is the virtual start of a path.
+// Rows and columns count from 1; 0 means none. Reduced costs c_ij - u_i - v_j stay >= 0, and 0
+// on the matched pairs.
 struct Assignment {
   int64_t n;
-  std::vector<double> c, u, v, minv;
-  std::vector<int64_t> row_of, way;  // row_of[j]: the row (1..n) on column j (1..n), 0 if free
-  std::vector<char> used;
+  std::vector<double> c, u, v, dist;
+  std::vector<int64_t> row_of, col_of, pred, rest, scanned;
 
   explicit Assignment(int64_t n)
-      : n(n), c(n * n), u(n + 1), v(n + 1, 0.0), minv(n + 1), row_of(n + 1), way(n + 1),
-        used(n + 1) {}
+      : n(n), c(n * n), u(n + 1), v(n + 1, 0.0), dist(n + 1), row_of(n + 1), col_of(n + 1),
+        pred(n + 1), rest(n) {}
 
-  double cost(int64_t i, int64_t j) const { return c[(i - 1) * n + (j - 1)]; }
+  const double* row(int64_t i) const { return c.data() + (i - 1) * n - 1; }  // row(i)[j], j >= 1
 
-  // the optimal total cost of c, the potentials v kept for the next call
+  // the optimal total cost of c; the potentials v are kept for the next call
   double solve() {
     std::fill(row_of.begin(), row_of.end(), 0);
-    // feasible row potentials for the kept v, and every row whose best column is still free
-    // matched on it (a zero reduced cost)
+    std::fill(col_of.begin(), col_of.end(), 0);
+    // feasible row potentials for the kept v; every row whose cheapest column is still free is
+    // matched on it (a zero reduced cost), the others wait for an augmenting path
     std::vector<int64_t> open;
     for (int64_t i = 1; i <= n; ++i) {
+      const double* ci = row(i);
       double best = INFINITY;
       int64_t arg = 1;
       for (int64_t j = 1; j <= n; ++j) {
-        const double r = cost(i, j) - v[j];
+        const double r = ci[j] - v[j];
         if (r < best) best = r, arg = j;
       }
       u[i] = best;
-      if (row_of[arg] == 0) row_of[arg] = i;
+      if (row_of[arg] == 0) row_of[arg] = i, col_of[i] = arg;
       else open.push_back(i);
     }
     for (int64_t i : open) augment(i);
     double total = 0;
-    for (int64_t j = 1; j <= n; ++j) total += cost(row_of[j], j);
+    for (int64_t j = 1; j <= n; ++j) total += row(row_of[j])[j];
     return total;
   }
 
-  // a shortest augmenting path from the free row i (Dijkstra on the reduced costs)
-  void augment(int64_t i) {
-    row_of[0] = i;
-    int64_t j0 = 0;
-    std::fill(minv.begin(), minv.end(), INFINITY);
-    std::fill(used.begin(), used.end(), 0);
-    do {
-      used[j0] = 1;
-      const int64_t i0 = row_of[j0];
-      double delta = INFINITY;
-      int64_t j1 = 0;
-      const double ui = u[i0];
-      const double* row = c.data() + (i0 - 1) * n - 1;
-      for (int64_t j = 1; j <= n; ++j) {
-        if (used[j]) continue;
-        const double cur = row[j] - ui - v[j];
-        if (cur < minv[j]) minv[j] = cur, way[j] = j0;
-        if (minv[j] < delta) delta = minv[j], j1 = j;
+  // a shortest augmenting path from the free row i0: Dijkstra on the reduced costs over the
+  // columns not yet scanned, the potentials updated once at the end (Jonker and Volgenant)
+  void augment(int64_t i0) {
+    int64_t left = n, at = 0;
+    for (int64_t k = 0; k < n; ++k) rest[k] = k + 1;
+    scanned.clear();
+    double low = INFINITY;
+    const double* c0 = row(i0);
+    for (int64_t k = 0; k < n; ++k) {
+      const int64_t j = k + 1;
+      dist[j] = c0[j] - u[i0] - v[j], pred[j] = i0;
+      if (dist[j] < low) low = dist[j], at = k;
+    }
+    int64_t sink;
+    for (;;) {  // `low` is the distance of column rest[at], the nearest not scanned
+      const int64_t j = rest[at];
+      if (row_of[j] == 0) {
+        sink = j;
+        break;
       }
-      for (int64_t j = 0; j <= n; ++j) {
-        if (used[j]) u[row_of[j]] += delta, v[j] -= delta;
-        else minv[j] -= delta;
+      rest[at] = rest[--left];
+      scanned.push_back(j);
+      const int64_t i = row_of[j];  // reached through its tight edge
+      const double base = low - u[i];
+      const double* ci = row(i);
+      double next = INFINITY;
+      for (int64_t k = 0; k < left; ++k) {
+        const int64_t q = rest[k];
+        const double d = base + ci[q] - v[q];
+        if (d < dist[q]) dist[q] = d, pred[q] = i;
+        if (dist[q] < next) next = dist[q], at = k;
       }
-      j0 = j1;
-    } while (row_of[j0] != 0);
-    do {
-      const int64_t j1 = way[j0];
-      row_of[j0] = row_of[j1];
-      j0 = j1;
-    } while (j0 != 0);
+      low = next;
+    }
+    for (int64_t j : scanned) {
+      const double t = low - dist[j];
+      v[j] -= t;
+      u[row_of[j]] += t;
+    }
+    u[i0] += low;
+    for (int64_t j = sink;;) {  // flip the path
+      const int64_t i = pred[j], was = col_of[i];
+      row_of[j] = i, col_of[i] = j;
+      if (i == i0) break;
+      j = was;
+    }
   }
 };
 
