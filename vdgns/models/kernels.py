@@ -17,8 +17,8 @@
 
 ``tests/test_kernels.py`` compares each with the torch paths.
 
-The kernels are compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler and
-``ninja`` are needed; both come with most Linux systems, ``pip install ninja`` otherwise), for this
+The kernels are compiled once per machine with ``torch.utils.cpp_extension`` (a C++ compiler,
+which most Linux systems have, and ``ninja``, a dependency of vdgns), for this
 CPU (``-march=native``), and cached under ``$VDGNS_CACHE`` (default ``~/.cache/vdgns``) in a file
 named by a hash of the source, the compiler flags, the torch version and the CPU's instruction
 sets, so machines that share a home directory each get their own. A build goes to a temporary
