@@ -553,11 +553,6 @@ def wasserstein_curve(true: np.ndarray, pred: np.ndarray, method: str = "auto") 
     takes it wherever it is built and the sizes are equal (the same values up to rounding,
     several times faster: docs/benchmarks.md, "(d) Full evaluation of a paper run").
     """
-    true, pred = np.asarray(true), np.asarray(pred)
-    if true.ndim != 3 or pred.ndim != 3 or true.shape[0] != pred.shape[0]:
-        raise ValueError(
-            f"true and pred must be (T, N, D) with the same T, got {true.shape} and {pred.shape}"
-        )
     return wasserstein_curves([(true, pred)], method)[0]
 
 
