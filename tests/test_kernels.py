@@ -202,7 +202,8 @@ def test_motion_maps_equal_the_torch_path(op, dm) -> None:
             if video.shape[2] % pool or video.shape[3] % pool:
                 continue
             fast = motion_maps(video, threshold, pool)
-            slow = motion_maps(video, threshold, pool, kernel=False)
+            with kernels.disabled():
+                slow = motion_maps(video, threshold, pool)
             assert fast.dtype == slow.dtype == torch.float32
             assert torch.equal(fast, slow), (tuple(video.shape), threshold, pool)
     for bad in (-0.1, 1.0):
@@ -212,7 +213,8 @@ def test_motion_maps_equal_the_torch_path(op, dm) -> None:
     assert torch.equal(one, torch.zeros(2, 1, 8, 12))
     half = motion_maps(real, 0.02, 4, dtype=torch.bfloat16)
     assert half.dtype == torch.bfloat16
-    assert torch.equal(half, motion_maps(real, 0.02, 4, torch.bfloat16, kernel=False))
+    with kernels.disabled():
+        assert torch.equal(half, motion_maps(real, 0.02, 4, torch.bfloat16))
 
 
 _PROBE = """

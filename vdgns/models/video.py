@@ -33,11 +33,7 @@ INPUTS = ("frames", "differences", "both", "motion")
 
 
 def motion_maps(
-    video: Tensor,
-    threshold: float,
-    pool: int = 1,
-    dtype: torch.dtype = torch.float32,
-    kernel: bool = True,
+    video: Tensor, threshold: float, pool: int = 1, dtype: torch.dtype = torch.float32
 ) -> Tensor:
     """``(B, F, H / pool, W / pool)`` motion maps of ``(B, F, H, W, C)`` videos: the share of
     each ``pool x pool`` pixel block where any colour channel changed by more than ``threshold``
@@ -49,14 +45,14 @@ def motion_maps(
     over the video: a uint8 ``|a - b|`` is ``max(a, b) - min(a, b)`` over each video's frames as
     flat byte rows (no int16 copy), the channels fold by an elementwise maximum, the comparison
     is against an integer (``d > t`` is ``d > floor(t)`` for integer ``d``) and the blocks are
-    summed as bytes before anything becomes float. With ``kernel`` (the default) a uint8 video on
-    the CPU goes through the compiled kernel (:func:`vdgns.models.kernels.motion_maps`, one read of
-    the bytes, the same maps) where it builds.
+    summed as bytes before anything becomes float. A uint8 video on the CPU goes through the
+    compiled kernel (:func:`vdgns.models.kernels.motion_maps`, one read of the bytes, the same
+    maps) where it builds, outside :func:`vdgns.models.kernels.disabled`.
     """
     if not 0 <= threshold < 1:
         raise ValueError(f"motion_maps: threshold must be in [0, 1) (pixel units), got {threshold}")
     batch, frames, height, width, channels = video.shape
-    if kernel and video.dtype == torch.uint8 and video.device.type == "cpu":
+    if video.dtype == torch.uint8 and video.device.type == "cpu":
         op = kernels.motion_maps()
         if op is not None and pool < 256 and height % pool == 0 and width % pool == 0:
             maps = op(video.contiguous(), math.floor(threshold * 255.0), pool)
