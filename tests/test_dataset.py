@@ -96,3 +96,39 @@ def test_target_and_integrator_reproduce_the_trajectory(tiny_data, dm):
         x, v = semi_implicit_euler(x, v, sample["target"].double())
     # 295 steps: only the float32 rounding of the stored targets accumulates
     torch.testing.assert_close(x, pos[398], atol=1e-4, rtol=0)
+
+
+def test_evaluation_splits_keep_what_they_read_and_give_the_same_samples(tiny_data):
+    """An evaluation split reads each trajectory's positions and each video once and hands the
+    same samples as a split that reads every sample from the file; with too small a budget it
+    keeps what fits and still gives the same samples."""
+    import pickle
+
+    from vdgns.data.dataset import StateDataset
+
+    dm = VideoStateDataModule(root=str(tiny_data))
+    assert dm.dataset("train").cache_bytes == 0  # training draws over many videos: read each
+    cached = dm.dataset("test")
+    assert cached.cache_bytes > 0
+    plain = StateDataset(cached.path, cached.history, 100, cached.video_frames)
+    small = StateDataset(cached.path, cached.history, 100, cached.video_frames, cache_bytes=3 << 20)
+    codes = list(PairedSampler(cached, seed=0, per_epoch=False))[:200]
+    for ds in (cached, small):
+        for code in codes:
+            a, b = ds[code], plain[code]
+            assert a.keys() == b.keys()
+            for key in a:
+                assert torch.equal(torch.as_tensor(a[key]), torch.as_tensor(b[key])), key
+    # every trajectory and video the codes touch is held once; the small budget stops in time
+    touched = {divmod(c, cached.n_traj)[0] // len(cached.frames) for c in codes}
+    videos = {c % cached.n_traj for c in codes}
+    assert {k for kind, k in cached._held if kind == "position"} == touched
+    assert {k for kind, k in cached._held if kind == "video"} == videos
+    assert 0 < small._held_bytes <= 3 << 20 and len(small._held) < len(cached._held)
+    # a sample's window is its own array: changing it leaves the held positions as they were
+    code = codes[0]
+    cached[code]["window"].add_(1.0)
+    assert torch.equal(cached[code]["window"], plain[code]["window"])
+    # a DataLoader worker starts empty (no copy of the parent's arrays through pickling)
+    clone = pickle.loads(pickle.dumps(cached))
+    assert clone._held == {} and clone._held_bytes == 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import bare_trainer
+from tests.conftest import bare_trainer, batches, trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
 from vdgns.models.simulator import TABLE2, VDGNS, Baseline
@@ -236,3 +236,40 @@ def test_training_lowers_the_loss(tiny_data, tmp_path):
     trainer.fit(model, datamodule=dm)
     first, last = np.mean(losses[:30]), np.mean(losses[-30:])
     assert last < 0.7 * first, f"loss {first:.3f} -> {last:.3f}"  # measured 1.55 -> 0.84
+
+
+def test_validation_and_test_loops_encode_each_video_once(dm):
+    """In Lightning's validation and test loops VDGNS encodes each paired video once and gives
+    the same metrics as encoding it for every state; training still encodes every batch."""
+    model = trained_briefly(VDGNS, dm, steps=4)
+    encoded: list[int] = []
+    encode = model.encode_video
+    model.encode_video = lambda video, lengths=None: (
+        encoded.append(len(video)) or encode(video, lengths)
+    )
+    results = {}
+    for reuse in (True, False):
+        model.reuse_encodings = reuse
+        encoded.clear()
+        trainer = L.Trainer(
+            logger=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            limit_test_batches=30,
+            limit_val_batches=30,
+        )
+        (results[reuse],) = trainer.test(model, datamodule=dm, verbose=False)
+        (val,) = trainer.validate(model, datamodule=dm, verbose=False)
+        results[reuse].update(val)
+        results[reuse]["encoded"] = sum(encoded)
+        assert model._round_encodings is None  # nothing held once a loop ends
+    videos, states = 0, 0
+    for loader in (dm.test_dataloader(), dm.val_dataloader()):
+        drawn = [raw["video_trajectory"] for raw in batches(dm, loader, 30)]
+        videos += len(torch.cat(drawn).unique())
+        states += sum(map(len, drawn))
+    assert results[True].pop("encoded") == videos < states
+    assert results[False].pop("encoded") == states
+    assert results[True].keys() == results[False].keys() and len(results[True]) >= 10
+    for key, value in results[True].items():
+        assert value == pytest.approx(results[False][key], rel=1e-5, abs=1e-12), key

@@ -28,6 +28,10 @@ from vdgns.data.dataset import (
 )
 from vdgns.data.features import Graph, NoiseConfig, Stats, build_graph
 
+#: Bytes of positions and videos an evaluation split (every split but ``train``) keeps in memory
+#: once read (:class:`StateDataset`'s ``cache_bytes``): the `paper` test split needs ~0.2 GB.
+EVAL_CACHE_BYTES = 1 << 30
+
 
 @dataclass
 class Batch:
@@ -151,6 +155,7 @@ class VideoStateDataModule(L.LightningDataModule):
                 h.pairing,
                 state_stride,
                 appearance=self.appearance if split == "train" else None,
+                cache_bytes=0 if split == "train" else EVAL_CACHE_BYTES,
             )
         return self.datasets[key]
 

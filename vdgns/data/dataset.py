@@ -51,6 +51,10 @@ class StateDataset(Dataset):
         state_stride: keep every n-th state (cheaper validation).
         appearance: with ``kind: random``, every video drawn is re-rendered with a random look
             (:mod:`vdgns.data.appearance`); the sampler then yields ``(code, style seed)`` pairs.
+        cache_bytes: keep up to this many bytes of the trajectories' positions and stored videos
+            in memory once read, for the samples drawn after (validation and test: every state of
+            a trajectory, and every state paired with the same video, read them again); 0 reads
+            every sample from the file. Per process: each DataLoader worker holds its own.
     """
 
     def __init__(
@@ -62,6 +66,7 @@ class StateDataset(Dataset):
         pairing: str = "other",
         state_stride: int = 1,
         appearance: AppearanceConfig | None = None,
+        cache_bytes: int = 0,
     ) -> None:
         if pairing not in PAIRINGS:
             raise DataError(f"pairing={pairing!r}: choose one of {PAIRINGS}")
@@ -109,6 +114,9 @@ class StateDataset(Dataset):
             self.candidates.append(same)
         self._file: h5py.File | None = None
         self._file_pid: int | None = None
+        self.cache_bytes = int(cache_bytes)
+        self._held: dict[tuple, np.ndarray] = {}
+        self._held_bytes = 0
 
     def _check_positions(self) -> None:
         """Positions that are not a simulation (NaN or inf, every particle at the origin, no
@@ -170,7 +178,18 @@ class StateDataset(Dataset):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_file"] = None
+        state["_held"], state["_held_bytes"] = {}, 0
         return state
+
+    def _hold(self, key: tuple, read) -> np.ndarray:
+        """``read()``, kept for the next call with ``key`` while the cache has room."""
+        arr = self._held.get(key)
+        if arr is None:
+            arr = read()
+            if self._held_bytes + arr.nbytes <= self.cache_bytes:
+                self._held[key] = arr
+                self._held_bytes += arr.nbytes
+        return arr
 
     def read_positions(self, k: int, frames: slice = slice(None)) -> np.ndarray:
         """Positions of trajectory ``k`` at ``frames``: (T, N, 2) float32 (checked on read)."""
@@ -220,7 +239,16 @@ class StateDataset(Dataset):
         code, style_seed = code if isinstance(code, tuple) else (code, None)
         state, video = divmod(int(code), self.n_traj)
         k, t = self.state(state)
-        return self.sample(self.read_window(k, t), k, t, video, self.read_video(video, style_seed))
+        if not self.cache_bytes:
+            window, frames = self.read_window(k, t), self.read_video(video, style_seed)
+        else:
+            window = self._hold(("position", k), lambda: self.read_positions(k))
+            window = window[t - self.history : t + 2].copy()
+            if style_seed is None or self.restyler is None:
+                frames = self._hold(("video", video), lambda: self.read_video(video))
+            else:  # a new look every draw: nothing to keep
+                frames = self.read_video(video, style_seed)
+        return self.sample(window, k, t, video, frames)
 
 
 class PairedSampler(DistributedSampler):

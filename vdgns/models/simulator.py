@@ -125,6 +125,10 @@ class Simulator(L.LightningModule):
     model_name = "simulator"
     #: Whether P is inferred from a video (``encode_video``) rather than given by the class.
     takes_video = False
+    #: In a validation or test loop, encode each video once and hand its P to every state paired
+    #: with it (the weights do not change within the loop); False encodes it for every state.
+    reuse_encodings = True
+    _round_encodings: dict | None = None
 
     def __init__(
         self,
@@ -295,13 +299,21 @@ class Simulator(L.LightningModule):
     def validation_step(self, batch, batch_idx: int) -> Tensor:
         return self._eval_step(batch, "val", self.val_mse)
 
+    def on_validation_epoch_start(self) -> None:
+        self._round_encodings = {} if self.reuse_encodings else None
+
     def on_validation_epoch_end(self) -> None:
+        self._round_encodings = None
         self._log_materials("val", self.val_mse)
 
     def test_step(self, batch, batch_idx: int) -> Tensor:
         return self._eval_step(batch, "test", self.test_mse)
 
+    def on_test_epoch_start(self) -> None:
+        self._round_encodings = {} if self.reuse_encodings else None
+
     def on_test_epoch_end(self) -> None:
+        self._round_encodings = None
         self._log_materials("test", self.test_mse)
 
     def param_groups(self) -> list[dict]:
@@ -403,7 +415,16 @@ class VDGNS(Simulator):
         return p
 
     def physical_encoding(self, batch) -> Tensor:
-        return self.encode_video(batch.video)
+        held = self._round_encodings
+        if held is None or self.training or torch.is_grad_enabled():
+            return self.encode_video(batch.video)
+        # a validation or test loop: the weights are fixed, so each video is encoded once
+        keys = batch.video_trajectory.tolist()
+        first = {k: i for i, k in reversed(list(enumerate(keys))) if k not in held}
+        if first:
+            rows = list(first.values())
+            held.update(zip(first, self.encode_video(batch.video[rows]).unbind(0)))
+        return torch.stack([held[k] for k in keys])
 
     def auxiliary_loss(self, batch, encoding: Tensor) -> Tensor | float:
         """In training, ``material_supervision`` x the cross-entropy of a linear classifier of the
