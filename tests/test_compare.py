@@ -141,3 +141,40 @@ def test_compare_without_rollout_curves(store, capsys):
     arts = {a.path for a in client.list_artifacts(cmp.run_id, "comparison")}
     assert "comparison/table1.md" in arts and "comparison/rollout_error.png" not in arts
     assert set(cmp.table) == {m for m in one if m != "model"}
+
+
+def test_compare_several_pairs(store, capsys):
+    """Two pairs: each model's mean over its runs, the ratio of the means with a bootstrap
+    interval over the pairs, every pair's own ratio logged at its step."""
+    uri, v, b, old = store["uri"], store["vdgns"], store["baseline"], store["old"]
+    new = compare.main(["--tracking-uri", uri, "--vdgns", v, v, "--baseline", b, old])
+    out = capsys.readouterr().out
+    assert "Table 1 over 2 pairs" in out and old in out and new in out
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    run = client.get_run(new)
+    assert run.data.tags["vdgns_runs"] == f"{v},{v}"
+    assert run.data.tags["baseline_runs"] == f"{b},{old}" and run.data.tags["pairs"] == "2"
+    one_v, one_b, one_old = (read_one_step(uri, r) for r in (v, b, old))
+    materials = [m for m in one_v if isinstance(one_v[m], dict) and m in one_b]
+    assert materials
+    for m in materials:
+        # the old baseline's known evaluation holds twice the MSE of its own: (V + V) / (B + 2B')
+        mean_b = (one_b[m]["mean"] + one_old[m]["mean"]) / 2
+        expected = one_v[m]["mean"] / mean_b
+        assert math.isclose(run.data.metrics[f"compare/pairs_ratio/{m}"], expected, rel_tol=1e-9)
+        lo = run.data.metrics[f"compare/pairs_ratio_ci_low/{m}"]
+        hi = run.data.metrics[f"compare/pairs_ratio_ci_high/{m}"]
+        per_pair = [one_v[m]["mean"] / one_b[m]["mean"], one_v[m]["mean"] / one_old[m]["mean"]]
+        assert min(per_pair) - 1e-12 <= lo < expected < hi <= max(per_pair) + 1e-12, m
+        history = client.get_metric_history(new, f"compare/ratio/{m}")
+        assert [h.step for h in sorted(history, key=lambda h: h.step)] == [0, 1]
+        got = [h.value for h in sorted(history, key=lambda h: h.step)]
+        assert got == pytest.approx(per_pair, rel=1e-9)
+    md = Path(client.download_artifacts(new, "comparison/pairs.md")).read_text()
+    assert "Ratio of the means [95% CI]" in md and "mean of 2 runs" in md
+    # unequal counts: one line naming both options and the fix
+    with pytest.raises(SystemExit) as e:
+        compare.cli_main(["--tracking-uri", uri, "--vdgns", v, v, "--baseline", b])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--vdgns has 2 runs and --baseline 1" in err and "the i-th with the i-th" in err

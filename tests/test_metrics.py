@@ -512,3 +512,35 @@ def test_variance_share() -> None:
     assert np.isnan(M.variance_share(np.ones((80, 6)), material))
     with pytest.raises(ValueError, match="S groups"):
         M.variance_share(by_background, material[:10])
+
+
+def test_pairs_ratio_draws_the_pairs_and_their_trajectories():
+    """The ratio of the pairs' means; its interval widens with the spread between pairs and
+    with the spread of the trajectories within them; one pair: no interval."""
+    rng = np.random.default_rng(0)
+
+    def row(scale, spread):
+        per_traj = scale * np.exp(spread * rng.standard_normal(30))
+        counts = np.full(30, 10.0)
+        return {
+            "mean": float(per_traj.mean()),
+            "trajectories": {"id": list(range(30)), "sum": per_traj * counts, "count": counts},
+        }
+
+    same = [(row(1.0, 0.1), row(1.0, 0.1)) for _ in range(4)]
+    spread = [(row(s, 0.1), row(1.0, 0.1)) for s in (0.6, 0.9, 1.2, 1.5)]
+    a, b = M.pairs_ratio(same), M.pairs_ratio(spread)
+    v = np.mean([p[0]["mean"] for p in spread])
+    w = np.mean([p[1]["mean"] for p in spread])
+    assert b["ratio"] == pytest.approx(v / w) and b["pairs"] == 4
+    assert b["levels"] == "pairs and trajectories"
+    assert a["ci_low"] < a["ratio"] < a["ci_high"] and b["ci_low"] < b["ratio"] < b["ci_high"]
+    assert (b["ci_high"] - b["ci_low"]) > 3 * (a["ci_high"] - a["ci_low"])
+    # without per-trajectory sums only the pairs are drawn: identical pairs, no width
+    bare = [({"mean": 2.0}, {"mean": 1.0})] * 3
+    c = M.pairs_ratio(bare)
+    assert c["levels"] == "pairs" and c["ci_low"] == c["ci_high"] == c["ratio"] == 2.0
+    one = M.pairs_ratio(spread[:1])
+    assert np.isnan(one["ci_low"]) and one["ratios"] == [pytest.approx(one["ratio"])]
+    md = M.pairs_to_markdown({"water": b}, ["s0", "s1", "s2", "s3"])
+    assert "Ratio, pair s3" in md and "mean of 4 runs" in md

@@ -13,8 +13,16 @@ bootstrap over the test trajectories (when both runs were evaluated on the same 
 well P tells the material of unseen videos) also ``comparison/encoding.md`` and
 ``compare/encoding_<name>``, ``compare/friction_pc1_spearman`` (n/a for the baseline). Examples::
 
+Several pairs (``--vdgns A B C --baseline X Y Z``: one pair per training seed, paired in that
+order) give Table 1 over the pairs: each model's mean over its runs, the ratio of those means
+with a 95 % interval from a bootstrap over the pairs and, within them, the test trajectories
+(:func:`vdgns.evaluation.metrics.pairs_ratio`), and every pair's own ratio, logged as
+``comparison/pairs.md``, ``comparison/pairs.json``, ``compare/pairs_ratio[_ci_low|_ci_high]/<material>``
+and ``compare/ratio/<material>`` at step i for the i-th pair. Examples::
+
     python -m vdgns.compare
     python -m vdgns.compare --vdgns 1f2e... --baseline 9c8b... --mlflow.tracking_uri sqlite:///mlflow.db
+    python -m vdgns.compare --vdgns 1f2e... 77aa... --baseline 9c8b... 0d3c...   # two seeds
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import numpy as np
 
 from vdgns import tracking
 from vdgns.config import CommandParser, add_tracking_argument
+from vdgns.errors import UsageError
 from vdgns.tracking import TrackingError
 
 ONE_STEP = "evaluation/one_step.json"
@@ -399,6 +408,117 @@ def compare(
     return cmp
 
 
+# --------------------------------------------------------------------------- several pairs
+
+
+@dataclass
+class PairsComparison:
+    """The result of :func:`compare_pairs`: every pair's :class:`Comparison` (not logged on its
+    own) and ``{material: metrics.pairs_ratio(...)}`` over them."""
+
+    pairs: list[Comparison]
+    table: dict[str, dict[str, Any]]
+    markdown: str
+    run_id: str | None = None
+
+
+def compare_pairs(
+    tracking_uri: str | None,
+    experiment: str,
+    vdgns_runs: Sequence[str],
+    baseline_runs: Sequence[str],
+    log: bool = True,
+) -> PairsComparison:
+    """Table 1 over several VDGNS/baseline pairs (the i-th VDGNS run with the i-th baseline
+    run, e.g. one pair per training seed); logged as one comparison run if ``log``."""
+    from vdgns.evaluation.metrics import pairs_ratio, pairs_to_markdown
+
+    if len(vdgns_runs) != len(baseline_runs) or not vdgns_runs:
+        raise UsageError(
+            f"--vdgns has {len(vdgns_runs)} runs and --baseline {len(baseline_runs)}: give one "
+            f"baseline run per VDGNS run, in the same order (the i-th with the i-th, e.g. seed "
+            f"by seed)"
+        )
+    uri = tracking.resolve_tracking_uri(tracking_uri)
+    tracking.configure_client()
+    tracking.prepare_store(uri)
+    runs, pairs = [], []
+    for v_id, b_id in zip(vdgns_runs, baseline_runs):
+        vrun = find_run(uri, experiment, "vdgns", v_id)
+        brun = find_run(uri, experiment, "baseline", b_id)
+        hashes = tuple(r.data.tags.get("dataset_hash", "unknown") for r in (vrun, brun))
+        runs += [vrun, brun]
+        pairs.append(
+            build_comparison(load_evaluation(uri, vrun), load_evaluation(uri, brun), hashes)
+        )
+    hashes = {r.data.tags.get("dataset_hash", "unknown") for r in runs}
+    if len(hashes) > 1:
+        print(
+            f"WARNING: the runs were trained on {len(hashes)} DIFFERENT data sets "
+            f"(dataset_hash {', '.join(sorted(hashes))}): the pairs do not compare like with like",
+            file=sys.stderr,
+        )
+    materials = [m for m in pairs[0].table if all(m in c.table for c in pairs)]
+    table = {
+        m: pairs_ratio([(c.vdgns.one_step[m], c.baseline.one_step[m]) for c in pairs])
+        for m in materials
+    }
+    labels = [f"{i + 1}" for i in range(len(pairs))]
+    cmp = PairsComparison(pairs, table, pairs_to_markdown(table, labels, scale=SCALE))
+    if log:
+        cmp.run_id = _log_pairs(uri, experiment, cmp, runs, len(hashes) > 1)
+    return cmp
+
+
+def _log_pairs(uri: str, experiment: str, cmp: PairsComparison, runs, mismatch: bool) -> str:
+    import mlflow
+    from mlflow.entities import Metric
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
+    preset = runs[0].data.tags.get("preset", "")
+    tags = {
+        "kind": "comparison",
+        "vdgns_runs": ",".join(c.vdgns.run_id for c in cmp.pairs),
+        "baseline_runs": ",".join(c.baseline.run_id for c in cmp.pairs),
+        "pairs": str(len(cmp.pairs)),
+        "dataset_hash": runs[0].data.tags.get("dataset_hash", "unknown"),
+        "dataset_mismatch": str(mismatch).lower(),
+        "preset": preset,
+        "code_version": _code_version(),
+    }
+    run = client.create_run(
+        exp_id, tags=tags, run_name=f"compare-{preset or 'runs'}-{len(cmp.pairs)}-pairs"
+    )
+    run_id = run.info.run_id
+    try:
+        client.log_text(run_id, cmp.markdown, "comparison/pairs.md")
+        payload = {
+            "pairs": [[c.vdgns.run_id, c.baseline.run_id] for c in cmp.pairs],
+            "table": cmp.table,
+            "per_pair": [c.table for c in cmp.pairs],
+        }
+        client.log_text(run_id, json.dumps(payload, indent=2), "comparison/pairs.json")
+        now = int(run.info.start_time)
+        metrics = []
+        for m, row in cmp.table.items():
+            for key in ("ratio", "ci_low", "ci_high"):
+                if _finite(row[key]):
+                    name = "pairs_ratio" if key == "ratio" else f"pairs_ratio_{key}"
+                    metrics.append(Metric(f"compare/{name}/{m}", row[key], now, 0))
+            for i, c in enumerate(cmp.pairs):
+                for key in ("ratio", "vdgns", "baseline"):
+                    if _finite(c.table[m][key]):
+                        metrics.append(Metric(f"compare/{key}/{m}", c.table[m][key], now, i))
+        client.log_batch(run_id, metrics=metrics)
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        raise
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -409,8 +529,18 @@ def _parser() -> CommandParser:
         "logged as a new MLflow run (kind=comparison).",
         config_file=True,
     )
-    p.add_option("--vdgns", metavar="RUN_ID", help="VDGNS run (default: latest FINISHED)")
-    p.add_option("--baseline", metavar="RUN_ID", help="baseline run (default: latest FINISHED)")
+    p.add_option(
+        "--vdgns",
+        metavar="RUN_ID",
+        nargs="+",
+        help="VDGNS run (default: latest FINISHED); several: one per pair, with as many --baseline",
+    )
+    p.add_option(
+        "--baseline",
+        metavar="RUN_ID",
+        nargs="+",
+        help="baseline run (default: latest FINISHED); several: the i-th pairs with the i-th --vdgns",
+    )
     add_tracking_argument(p, experiment="vdgns")
     return p
 
@@ -424,7 +554,11 @@ def main(argv: list[str] | None = None) -> str | None:
     args = parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
-    cmp = compare(uri, args.mlflow.experiment, args.vdgns, args.baseline)
+    vdgns_runs, baseline_runs = args.vdgns or [], args.baseline or []
+    if len(vdgns_runs) > 1 or len(baseline_runs) > 1:
+        return _main_pairs(uri, args.mlflow.experiment, vdgns_runs, baseline_runs)
+    first = vdgns_runs[0] if vdgns_runs else None
+    cmp = compare(uri, args.mlflow.experiment, first, baseline_runs[0] if baseline_runs else None)
     print(
         f"Table 1: one-step MSE [x{SCALE:g}], VDGNS run {cmp.vdgns.run_id} vs baseline run "
         f"{cmp.baseline.run_id}\n"
@@ -444,6 +578,20 @@ def main(argv: list[str] | None = None) -> str | None:
 
     exp = mlflow.MlflowClient(tracking_uri=uri).get_run(cmp.run_id).info.experiment_id
     print(f"comparison run {cmp.run_id} in experiment {args.mlflow.experiment!r} [{uri}]")
+    print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{cmp.run_id}")
+    return cmp.run_id
+
+
+def _main_pairs(uri: str, experiment: str, vdgns_runs, baseline_runs) -> str | None:
+    import mlflow
+
+    cmp = compare_pairs(uri, experiment, vdgns_runs, baseline_runs)
+    print(f"Table 1 over {len(cmp.pairs)} pairs: one-step MSE [x{SCALE:g}]\n")
+    for i, c in enumerate(cmp.pairs):
+        print(f"  pair {i + 1}: VDGNS run {c.vdgns.run_id}, baseline run {c.baseline.run_id}")
+    print("\n" + cmp.markdown)
+    exp = mlflow.MlflowClient(tracking_uri=uri).get_run(cmp.run_id).info.experiment_id
+    print(f"comparison run {cmp.run_id} in experiment {experiment!r} [{uri}]")
     print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{cmp.run_id}")
     return cmp.run_id
 

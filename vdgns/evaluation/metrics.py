@@ -77,6 +77,8 @@ __all__ = [
     "one_step_mse_table",
     "outside_fraction_curve",
     "pca_2d",
+    "pairs_ratio",
+    "pairs_to_markdown",
     "rollout_table_markdown",
     "silhouette",
     "silhouette_by_length",
@@ -479,6 +481,93 @@ def comparison_to_markdown(
     note = (
         "\n[lo, hi]: 95% interval of the mean, from a bootstrap over the test trajectories "
         "(the ratio's: paired, the same trajectories for both models).\n"
+    )
+    return "\n".join(lines) + "\n" + note
+
+
+def _shared_trajectories(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    ta, tb = a.get("trajectories"), b.get("trajectories")
+    return bool(ta and tb) and list(ta["id"]) == list(tb["id"])
+
+
+def pairs_ratio(
+    pairs: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]],
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """VDGNS / baseline over several pairs of runs (e.g. one per training seed), one material.
+
+    ``pairs``: ``(vdgns row, baseline row)`` of each pair, rows of :func:`one_step_mse_table`
+    (``"mean"``, and ``"trajectories"`` with the per-trajectory sums where evaluated so).
+    ``ratio`` is the ratio of the pairs' means (the mean over the pairs of each model's mean
+    MSE, one over the other); its interval is a two-level bootstrap: each resample draws the
+    pairs with replacement (the spread between training runs) and, within each drawn pair, its
+    test trajectories with replacement, the same for both models (the spread of the test set).
+    Where a pair lacks the per-trajectory sums of the same trajectories, only the pairs are
+    drawn. NaN interval with fewer than 2 pairs. With a handful of pairs the interval is rough:
+    it cannot show a spread between runs larger than the pairs it has seen.
+
+    Returns ``{"ratio", "ci_low", "ci_high", "vdgns", "baseline", "ratios": [per pair],
+    "pairs": n, "levels": "pairs and trajectories" | "pairs"}``.
+    """
+    v = np.array([float(a["mean"]) for a, _ in pairs])
+    b = np.array([float(x["mean"]) for _, x in pairs])
+    if len(pairs) == 0:
+        raise ValueError("pairs_ratio needs at least one pair of runs")
+    nested = all(_shared_trajectories(a, x) for a, x in pairs)
+    out: dict[str, Any] = {
+        "ratio": float(v.mean() / b.mean()) if b.mean() != 0 else float("nan"),
+        "ci_low": float("nan"),
+        "ci_high": float("nan"),
+        "vdgns": float(v.mean()),
+        "baseline": float(b.mean()),
+        "ratios": [float(r) for r in v / b],
+        "pairs": len(pairs),
+        "levels": "pairs and trajectories" if nested else "pairs",
+    }
+    if len(pairs) < 2:
+        return out
+    vs = np.tile(v, (n_resamples, 1))
+    bs = np.tile(b, (n_resamples, 1))
+    if nested:
+        for i, (a, x) in enumerate(pairs):
+            ta, tb = a["trajectories"], x["trajectories"]
+            w = bootstrap_weights(len(ta["id"]), n_resamples, seed + 1 + i)
+            vs[:, i] = (w @ np.asarray(ta["sum"], float)) / (w @ np.asarray(ta["count"], float))
+            bs[:, i] = (w @ np.asarray(tb["sum"], float)) / (w @ np.asarray(tb["count"], float))
+    drawn = bootstrap_weights(len(pairs), n_resamples, seed)
+    lo, hi = _percentiles((drawn * vs).sum(1) / (drawn * bs).sum(1), level)
+    out["ci_low"], out["ci_high"] = float(lo), float(hi)
+    return out
+
+
+def pairs_to_markdown(
+    table: Mapping[str, Mapping[str, Any]], labels: Sequence[str], scale: float = 1e-8
+) -> str:
+    """Markdown of ``{material: pairs_ratio(...)}``; ``labels`` name the pairs (e.g. run ids)."""
+    unit = f"[x{scale:g}]"
+    n = len(labels)
+    head = [
+        "System",
+        f"One-step MSE {unit} VDGNS, mean of {n} runs",
+        f"One-step MSE {unit} Baseline, mean of {n} runs",
+        "Ratio of the means [95% CI]",
+        *(f"Ratio, pair {label}" for label in labels),
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, r in table.items():
+        ratio = _fmt(r["ratio"], 3)
+        if np.isfinite(r["ci_low"]):
+            ratio += f" [{_fmt(r['ci_low'], 3)}, {_fmt(r['ci_high'], 3)}]"
+        cells = [m, _fmt(r["vdgns"] / scale), _fmt(r["baseline"] / scale), ratio]
+        lines.append("| " + " | ".join(cells + [_fmt(x, 3) for x in r["ratios"]]) + " |")
+    levels = {r["levels"] for r in table.values()}
+    drawn = "the pairs" if levels == {"pairs"} else "the pairs, then each pair's test trajectories"
+    note = (
+        f"\n[lo, hi]: 95% interval of the ratio of the means, from a bootstrap that draws "
+        f"{drawn} with replacement ({BOOTSTRAP_RESAMPLES} resamples; with few pairs a rough "
+        f"interval: it cannot show a spread between runs larger than the pairs it has seen).\n"
     )
     return "\n".join(lines) + "\n" + note
 
