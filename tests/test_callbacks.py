@@ -230,6 +230,7 @@ def test_evaluate_reruns_into_the_same_run(store, capsys):
     )  # fmt: skip
     out = capsys.readouterr().out
     assert "logged into MLflow run" in out and "mlflow ui --backend-store-uri" in out
+    assert "test/* metrics, 1 batch (--limit_test_batches)" in out  # the loop's own time
     assert "evaluation/rollout.json" in logged["rollout"] and logged["latent"] == []
     history = client.get_metric_history(run_id, "eval/one_step_mse/sand")
     assert len(history) == before + 1

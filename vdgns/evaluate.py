@@ -18,6 +18,7 @@ from __future__ import annotations
 import inspect
 import os
 import sys
+import time
 
 from vdgns import tracking
 from vdgns.config import (
@@ -162,8 +163,16 @@ def main(argv: list[str] | None = None) -> dict[str, list[str]]:
             limit_test_batches=args.limit_test_batches,
         )
     print(f"evaluating {tags.get('model')} run {args.run_id} on {dm.root} (preset {preset})")
+    t0 = time.perf_counter()
     with no_leafspec_warning():
         trainer.test(model, datamodule=dm, verbose=False)
+    loop = time.perf_counter() - t0 - sum(cb.seconds for cb in callbacks if cb.applies(model))
+    n = args.limit_test_batches
+    if isinstance(n, int):
+        share = f"{n} batch{'es' * (n != 1)}"
+    else:
+        share = "all" if n == 1 else f"{n:g} of the batches"
+    print(f"  {'test loop':<11} {loop:6.1f} s  test/* metrics, {share} (--limit_test_batches)")
 
     logged = {cb.key: cb.logged for cb in callbacks}
     for cb in callbacks:
