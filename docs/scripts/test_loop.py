@@ -71,7 +71,11 @@ def main(argv: list[str] | None = None) -> None:
         seconds, values = test_loop(model, dm, batches, once)
         results[once] = values
         what = "once per video" if once else "per state (before)"
-        print(f"{what:<20} {seconds:7.1f} s  {dm.hparams.batch_size}-state batches, {batches}")
+        held = dm.dataset("test")._held_bytes / 2**20
+        print(
+            f"{what:<20} {seconds:7.1f} s  {dm.hparams.batch_size}-state batches, {batches}; "
+            f"the test split held {held:.0f} MiB"
+        )
         for key, value in values.items():
             print(f"    {key:<28} {value:.6g}")
     diff = max(
