@@ -27,6 +27,7 @@ and ``compare/ratio/<material>`` at step i for the i-th pair. Examples::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -292,14 +293,10 @@ def _finite(x: float) -> bool:
 
 def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseline_run) -> str:
     """Log ``cmp`` as a new run of ``experiment``; returns its id."""
-    import mlflow
     from mlflow.entities import Metric
 
     from vdgns.evaluation.metrics import COMPARISON_CSV_COLUMNS, table_to_csv
 
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
     vh, bh = cmp.dataset_hashes
     preset = vdgns_run.data.tags.get("preset", "")
     tags = {
@@ -317,9 +314,8 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
             for w in (cmp.vdgns.walls, cmp.baseline.walls)
         ),
     }
-    run = client.create_run(exp_id, tags=tags, run_name=f"compare-{preset or 'runs'}")
-    run_id = run.info.run_id
-    try:
+    with _new_run(uri, experiment, tags, f"compare-{preset or 'runs'}") as (client, run):
+        run_id = run.info.run_id
         client.log_text(run_id, cmp.markdown, "comparison/table1.md")
         client.log_text(
             run_id, table_to_csv(cmp.table, COMPARISON_CSV_COLUMNS), "comparison/table1.csv"
@@ -355,11 +351,25 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
                 name = key.removeprefix("eval/").replace("/", "_")
                 metrics.append(Metric(f"compare/{name}", float(v), now, 0))
         client.log_batch(run_id, metrics=metrics)
-    except BaseException:
-        client.set_terminated(run_id, "FAILED")
-        raise
-    client.set_terminated(run_id, "FINISHED")
     return run_id
+
+
+@contextlib.contextmanager
+def _new_run(uri: str, experiment: str, tags: dict[str, str], name: str):
+    """``(client, run)`` of a new run of ``experiment`` (made if missing): FINISHED when the
+    block ends, FAILED if it raises."""
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
+    run = client.create_run(exp_id, tags=tags, run_name=name)
+    try:
+        yield client, run
+    except BaseException:
+        client.set_terminated(run.info.run_id, "FAILED")
+        raise
+    client.set_terminated(run.info.run_id, "FINISHED")
 
 
 def _code_version() -> str:
@@ -471,12 +481,8 @@ def compare_pairs(
 
 
 def _log_pairs(uri: str, experiment: str, cmp: PairsComparison, runs, mismatch: bool) -> str:
-    import mlflow
     from mlflow.entities import Metric
 
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
     preset = runs[0].data.tags.get("preset", "")
     tags = {
         "kind": "comparison",
@@ -488,11 +494,9 @@ def _log_pairs(uri: str, experiment: str, cmp: PairsComparison, runs, mismatch: 
         "preset": preset,
         "code_version": _code_version(),
     }
-    run = client.create_run(
-        exp_id, tags=tags, run_name=f"compare-{preset or 'runs'}-{len(cmp.pairs)}-pairs"
-    )
-    run_id = run.info.run_id
-    try:
+    name = f"compare-{preset or 'runs'}-{len(cmp.pairs)}-pairs"
+    with _new_run(uri, experiment, tags, name) as (client, run):
+        run_id = run.info.run_id
         client.log_text(run_id, cmp.markdown, "comparison/pairs.md")
         payload = {
             "pairs": [[c.vdgns.run_id, c.baseline.run_id] for c in cmp.pairs],
@@ -512,10 +516,6 @@ def _log_pairs(uri: str, experiment: str, cmp: PairsComparison, runs, mismatch: 
                     if _finite(c.table[m][key]):
                         metrics.append(Metric(f"compare/{key}/{m}", c.table[m][key], now, i))
         client.log_batch(run_id, metrics=metrics)
-    except BaseException:
-        client.set_terminated(run_id, "FAILED")
-        raise
-    client.set_terminated(run_id, "FINISHED")
     return run_id
 
 
