@@ -413,6 +413,12 @@ def _csv_number(v: Any) -> str:
     return repr(float(v))
 
 
+def _shared_trajectories(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    """Whether two Table 1 rows carry the per-trajectory sums of the same test trajectories."""
+    ta, tb = a.get("trajectories"), b.get("trajectories")
+    return bool(ta and tb) and list(ta["id"]) == list(tb["id"])
+
+
 def compare_tables(
     vdgns_table: Mapping[str, Mapping[str, float]],
     baseline_table: Mapping[str, Mapping[str, float]],
@@ -438,8 +444,8 @@ def compare_tables(
             row[f"{name}_ci_high"] = float(t.get("ci_high", t["mean"] + t["ci95"]))
         row["ratio"] = float(v["mean"] / b["mean"]) if b["mean"] != 0 else float("nan")
         row["ratio_ci_low"] = row["ratio_ci_high"] = float("nan")
-        tv, tb = v.get("trajectories"), b.get("trajectories")
-        if tv and tb and list(tv["id"]) == list(tb["id"]):
+        if _shared_trajectories(v, b):
+            tv, tb = v["trajectories"], b["trajectories"]
             row["ratio_ci_low"], row["ratio_ci_high"] = bootstrap_ratio_ci(
                 (tv["sum"], tv["count"]), (tb["sum"], tb["count"])
             )
@@ -483,11 +489,6 @@ def comparison_to_markdown(
         "(the ratio's: paired, the same trajectories for both models).\n"
     )
     return "\n".join(lines) + "\n" + note
-
-
-def _shared_trajectories(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
-    ta, tb = a.get("trajectories"), b.get("trajectories")
-    return bool(ta and tb) and list(ta["id"]) == list(tb["id"])
 
 
 def pairs_ratio(
