@@ -116,3 +116,53 @@ def test_fit_help_and_usage_errors(capsys):
         fit.UsageError, match="--model 'vdgnz' is not known: choose one of vdgns, baseline"
     ):
         fit.main(["--model", "vdgnz"])
+
+
+def test_fit_with_a_moving_average_of_the_weights(tiny_data, tmp_path, monkeypatch):
+    """``--ema_decay``: training itself is unchanged (the current weights equal those of a run
+    without it, same seed); every checkpoint holds the average and the current weights; the best
+    checkpoint's average is what ``trainer.test`` and the logged model use (and, without the
+    option, the logged model is the best checkpoint's too); a resume must repeat the option."""
+    monkeypatch.chdir(tmp_path)
+    steps = ("--trainer.limit_train_batches", "6", "--trainer.val_check_interval", "3")
+    a, b = tmp_path / "a", tmp_path / "b"
+    plain = fit_run("baseline", tiny_data, a, *steps, evaluate=False)
+    ema = fit_run("baseline", tiny_data, a, "--ema_decay", "0.5", *steps, evaluate=False)
+    # with trainer.test at the end (the evaluation config keeps Lightning's one checkpoint)
+    tested = fit_run("baseline", tiny_data, b, "--ema_decay", "0.5", *steps)
+
+    def saved(root, run_id, pattern):
+        (path,) = (root / "checkpoints").glob(f"*/{run_id}/{pattern}")
+        return torch.load(path, map_location="cpu", weights_only=False)
+
+    last_plain = saved(a, plain, "last.ckpt")
+    assert "current_model_state" not in last_plain
+    for last in (saved(a, ema, "last.ckpt"), saved(b, tested, "*.ckpt")):
+        current, average = last["current_model_state"], last["state_dict"]
+        assert current.keys() == last_plain["state_dict"].keys() == average.keys()
+        for k, v in last_plain["state_dict"].items():
+            torch.testing.assert_close(current[k], v, rtol=0, atol=0, msg=k)
+        weights = [k for k, v in current.items() if k.startswith("gns.") and v.is_floating_point()]
+        assert weights and all(not torch.equal(current[k], average[k]) for k in weights)
+        for k in ("acc_std", "stats_ready"):  # buffers are copied
+            assert torch.equal(current[k], average[k]), k
+
+    for root, run_id, best in ((a, plain, "best-*"), (a, ema, "best-*"), (b, tested, "*.ckpt")):
+        mlflow.set_tracking_uri(f"sqlite:///{root}/mlflow.db")
+        logged = mlflow.pytorch.load_model(f"runs:/{run_id}/model").state_dict()
+        for k, v in saved(root, run_id, best)["state_dict"].items():
+            torch.testing.assert_close(logged[k], v, rtol=0, atol=0, msg=k)
+    params = mlflow.MlflowClient(f"sqlite:///{a}/mlflow.db").get_run(ema).data.params
+    assert params["ema_decay"] == "0.5"
+
+    with pytest.raises(fit.UsageError, match="with --ema_decay: pass its value"):
+        fit_run("baseline", tiny_data, a, *steps, "--resume", ema, evaluate=False)
+    with pytest.raises(fit.UsageError, match="without --ema_decay: leave it out"):
+        fit_run("baseline", tiny_data, a, "--ema_decay", "0.9", "--resume", plain, evaluate=False)
+    resumed = fit_run(
+        "baseline", tiny_data, a, "--ema_decay", "0.5", *steps, "--resume", ema,
+        "--trainer.max_epochs", "2", evaluate=False,
+    )  # fmt: skip
+    assert resumed == ema and saved(a, ema, "last.ckpt")["global_step"] == 12
+    with pytest.raises(fit.UsageError, match=r"--ema_decay 1.0 must lie in \(0, 1\)"):
+        fit_run("baseline", tiny_data, a, "--ema_decay", "1", evaluate=False)

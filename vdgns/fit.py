@@ -79,6 +79,13 @@ def build_cli(model: str, preset: str, args: list[str]):
                 help="how often last.ckpt is written (default: the config's, 500 steps)",
             )
             parser.add_argument(
+                "--ema_decay",
+                type=float | None,
+                default=None,
+                help="validate, select, test and log an exponential moving average of the "
+                "weights with this decay per step (e.g. 0.999); default: the weights as trained",
+            )
+            parser.add_argument(
                 "--evaluate",
                 type=bool,
                 default=True,
@@ -144,10 +151,13 @@ def _seed_of(seed) -> int:
     return seed if isinstance(seed, int) and not isinstance(seed, bool) else 0
 
 
-def _check_same_model(run_id: str, ckpt_path: Path, model_name: str, model) -> None:
+def _check_same_model(
+    run_id: str, ckpt_path: Path, model_name: str, model, ema_decay: float | None = None
+) -> None:
     """Stop before resuming a run with model options other than those it was trained with
     (a default changed since, or an option given differently): its checkpoint would not load,
-    or would go on as another model."""
+    or would go on as another model. The same for ``--ema_decay``: a run averaged from its
+    start, or not at all."""
     import torch
 
     from vdgns.models.simulator import checkpoint_hparams
@@ -156,6 +166,17 @@ def _check_same_model(run_id: str, ckpt_path: Path, model_name: str, model) -> N
         return asdict(value) if is_dataclass(value) else value
 
     saved = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    averaged = "current_model_state" in saved
+    if averaged != (ema_decay is not None):
+        raise UsageError(
+            f"run {run_id} was trained "
+            + (
+                "with --ema_decay: pass its value (the run's param ema_decay)"
+                if averaged
+                else "without --ema_decay: leave it out"
+            )
+            + " to resume it"
+        )
     trained = checkpoint_hparams(model_name, saved.get("hyper_parameters") or {})
     differ = [
         (k, plain(trained[k]), plain(v))
@@ -233,7 +254,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
                 f"with another --checkpoint_dir?)"
             )
-        _check_same_model(run_id, ckpt_path, model_name, model)
+        _check_same_model(run_id, ckpt_path, model_name, model, cfg.ema_decay)
 
     meta = dm.metadata
     seed = cfg.seed_everything
@@ -259,6 +280,10 @@ def run(cli, model_name: str, preset: str) -> str | None:
     )
     trainer.loggers = [logger, *trainer.loggers]
     trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+    if cfg.ema_decay is not None:  # after the checkpoint writers (vdgns.models.averaging)
+        from vdgns.models.averaging import WeightEMA
+
+        trainer.callbacks.append(WeightEMA(cfg.ema_decay))
     if cfg.checkpoint_every_n_steps:
         for cb in trainer.checkpoint_callbacks:
             if cb._every_n_train_steps:  # the step-based last.ckpt writer
@@ -288,12 +313,14 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 f"interrupted: resume with `python -m vdgns.fit --model {model_name} --resume {run_id}`"
             )
         return run_id if rank0 else None
+    best = next(
+        (cb.best_model_path for cb in trainer.checkpoint_callbacks if cb.best_model_path), ""
+    )
     if cfg.evaluate:  # test metrics and the evaluation callbacks, on the best weights
-        best = next(
-            (cb.best_model_path for cb in trainer.checkpoint_callbacks if cb.best_model_path), ""
-        )
         with no_leafspec_warning():
             trainer.test(model, datamodule=dm, ckpt_path=best or None, verbose=False)
+    elif best:  # the run's model is its best checkpoint's, evaluated or not
+        _load_weights(model, best)
     if not rank0:
         return None
     _log_model(uri, run_id, model, trainer)
@@ -302,6 +329,14 @@ def run(cli, model_name: str, preset: str) -> str | None:
     print(f"  browse: {tracking.ui_command(uri)}  ->  #/experiments/{exp}/runs/{run_id}")
     print(f"  model:  mlflow.pytorch.load_model('runs:/{run_id}/model')")
     return run_id
+
+
+def _load_weights(model, path: str) -> None:
+    """The weights of the checkpoint at ``path`` (of this run) into ``model``."""
+    import torch
+
+    state = torch.load(path, map_location=model.device, weights_only=False)["state_dict"]
+    model.load_state_dict(state)
 
 
 def _log_model(uri: str, run_id: str, model, trainer) -> None:
