@@ -127,7 +127,9 @@ def test_fit_with_a_moving_average_of_the_weights(tiny_data, tmp_path, monkeypat
     steps = ("--trainer.limit_train_batches", "6", "--trainer.val_check_interval", "3")
     a, b = tmp_path / "a", tmp_path / "b"
     plain = fit_run("baseline", tiny_data, a, *steps, evaluate=False)
-    ema = fit_run("baseline", tiny_data, a, "--ema_decay", "0.5", *steps, evaluate=False)
+    # last.ckpt written at the end of steps 3 and 6, before the average has seen the step
+    every3 = ("--checkpoint_every_n_steps", "3")
+    ema = fit_run("baseline", tiny_data, a, "--ema_decay", "0.5", *steps, *every3, evaluate=False)
     # with trainer.test at the end (the evaluation config keeps Lightning's one checkpoint)
     tested = fit_run("baseline", tiny_data, b, "--ema_decay", "0.5", *steps)
 
@@ -136,6 +138,9 @@ def test_fit_with_a_moving_average_of_the_weights(tiny_data, tmp_path, monkeypat
         return torch.load(path, map_location="cpu", weights_only=False)
 
     last_plain = saved(a, plain, "last.ckpt")
+    first = saved(a, ema, "last.ckpt")
+    assert first["global_step"] == int(first["averaging_state"]["n_averaged"]) == 6
+    assert first["callbacks"]["WeightEMA"] == {"latest_update_step": 6}
     assert "current_model_state" not in last_plain
     for last in (saved(a, ema, "last.ckpt"), saved(b, tested, "*.ckpt")):
         current, average = last["current_model_state"], last["state_dict"]
@@ -160,9 +165,12 @@ def test_fit_with_a_moving_average_of_the_weights(tiny_data, tmp_path, monkeypat
     with pytest.raises(fit.UsageError, match="without --ema_decay: leave it out"):
         fit_run("baseline", tiny_data, a, "--ema_decay", "0.9", "--resume", plain, evaluate=False)
     resumed = fit_run(
-        "baseline", tiny_data, a, "--ema_decay", "0.5", *steps, "--resume", ema,
+        "baseline", tiny_data, a, "--ema_decay", "0.5", *steps, *every3, "--resume", ema,
         "--trainer.max_epochs", "2", evaluate=False,
     )  # fmt: skip
-    assert resumed == ema and saved(a, ema, "last.ckpt")["global_step"] == 12
+    assert resumed == ema
+    after = saved(a, ema, "last.ckpt")  # the resumed average took every step once
+    assert after["global_step"] == 12 and int(after["averaging_state"]["n_averaged"]) == 12
+    assert after["callbacks"]["WeightEMA"] == {"latest_update_step": 12}
     with pytest.raises(fit.UsageError, match=r"--ema_decay 1.0 must lie in \(0, 1\)"):
         fit_run("baseline", tiny_data, a, "--ema_decay", "1", evaluate=False)
