@@ -220,3 +220,28 @@ def test_statistics_features_equal_the_models_on_many_states(dm):
             order = np.lexsort(ref.T[::-1])
             ours = edges.numpy()
             np.testing.assert_allclose(ours[np.lexsort(ours.T[::-1])], ref[order], atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "random_walk"])
+def test_clean_fraction_leaves_whole_states_without_velocity_noise(dm, kind):
+    """``clean_fraction``: about that share of the states (drawn per state) have the clean
+    velocities and targets, every particle of the others is noisy (and, corrected, its target);
+    the noise study's ``scaled`` noise is on every state; a share outside [0, 1) is refused."""
+    ds = dm.dataset("train")
+    raw = collate([ds[i] for i in range(0, len(ds), len(ds) // 80)][:80])
+    w, b, material, target = raw["window"], raw["batch"], raw["material"], raw["target"]
+    clean = build_graph(w, b, dm.stats, target)
+    noise = NoiseConfig(
+        kind=kind, edge_std=0.0, correct_target=kind == "gaussian", clean_fraction=0.25
+    )
+    g = build_graph(w, b, dm.stats, target, noise, torch.Generator().manual_seed(0), material)
+    moved = ((g.x - clean.x).abs().amax(1) > 0) | ((g.target - clean.target).abs().amax(1) > 0)
+    per_state = torch.zeros(len(raw["material"]), dtype=torch.long).index_add_(0, b, moved.long())
+    size = torch.bincount(b)
+    assert bool(((per_state == 0) | (per_state == size)).all())  # whole states, clean or noisy
+    share = float((per_state == 0).float().mean())
+    assert 0.08 <= share <= 0.45, share  # 80 states, each clean with probability 0.25
+    assert NoiseConfig(clean_fraction=0.25).scaled(0.5).clean_fraction == 0.0
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="clean_fraction"):
+            NoiseConfig(clean_fraction=bad)

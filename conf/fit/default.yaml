@@ -79,6 +79,7 @@ data:
     wall_std: 0.0
     correct_target: false     # the paper's clean targets; true: corrected for the velocity noise; [sand, snow]: those materials only
     velocity_scale: null      # per material, a factor on the velocity noise, e.g. {sand: 0.1, snow: 0.1}
+    clean_fraction: 0.0       # share of training states without velocity noise (0: every state noisy, the paper)
   appearance:                 # how training videos look (vdgns/data/appearance.py)
     kind: random              # re-rendered at every draw: random colour, opacity, background; `stored`: the paper's
     mirror: true              # half of the draws mirrored left-right

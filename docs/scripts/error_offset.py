@@ -6,11 +6,16 @@ Table 1: the one-step MSE, the part of it that is the mean error over all the ma
 particles and states (one constant vector, printed), and the part that is each state's own mean
 error (a whole pile pushed one way), against the rest (particles against each other).
 
+With ``--noise``, the inputs carry the run's training noise (edges, velocities or both; the
+target corrected as in training): does the offset belong to clean inputs?
+
 Usage: python docs/scripts/error_offset.py RUN_ID [RUN_ID ...] [--material sand] [--stride N]
+       [--noise none|edges|velocities|both]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -25,13 +30,15 @@ from vdgns.evaluation import studies
 from vdgns.simulate import load_trained_run
 
 
-def split_error(model, dm, ds, states, videos) -> tuple[float, torch.Tensor, float]:
-    """(MSE, the mean error vector, the MSE of each state's mean error) over ``states``."""
+def split_error(model, dm, ds, states, videos, noise=None) -> tuple[float, torch.Tensor, float]:
+    """(MSE, the mean error vector, the MSE of each state's mean error) over ``states``, with
+    input ``noise`` (a :class:`NoiseConfig`, drawn with seed 0) or clean inputs."""
+    generator = torch.Generator().manual_seed(0) if noise is not None else None
     table = studies._video_table(model, ds)
     errors, owner = [], []
     with torch.no_grad():
         for index, raw in studies._state_batches(ds, states, videos, studies.MAX_NODES):
-            batch = dm.make_batch(raw, None, None, stats=model.stats)
+            batch = dm.make_batch(raw, noise, generator, stats=model.stats)
             p = model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
             pred = model.predict_acceleration(batch.graph, p)
             errors.append(pred.double() - batch.graph.target.double())
@@ -63,6 +70,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_option("run_ids", nargs="+", help="runs of vdgns.fit")
     p.add_option("--material", default="sand", choices=list(MATERIALS), help="(sand)")
     p.add_option("--stride", type=int, default=10, help="every n-th test state (10)")
+    p.add_option(
+        "--noise",
+        default="none",
+        choices=["none", "edges", "velocities", "both"],
+        help="inputs with the run's training noise on the edge attributes, the velocities, both, "
+        "or clean (none, as Table 1)",
+    )
     add_tracking_argument(p)
     args = p.parse_args(argv)
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
@@ -78,6 +92,13 @@ def main(argv: list[str] | None = None) -> None:
         model = trained.model.eval()
         dm = datamodule_from_run(trained.config, None, verify=False)
         ds = dm.dataset("test", args.stride)
+        noise = None
+        if args.noise != "none":
+            keep = {"edges": ("edge_std",), "velocities": ("velocity_std",)}.get(
+                args.noise, ("edge_std", "velocity_std")
+            )
+            off = {k: 0.0 for k in ("edge_std", "velocity_std", "wall_std") if k not in keep}
+            noise = dataclasses.replace(dm.noise, **off)
         k = list(MATERIALS).index(args.material)
         frames = len(ds.frames)
         states = np.concatenate(
@@ -90,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
         for path in checkpoints(uri, run_id):
             state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
             model.load_state_dict(state)
-            mse, offset, per_state = split_error(model, dm, ds, states, videos)
+            mse, offset, per_state = split_error(model, dm, ds, states, videos, noise)
             print(
                 f"| {run_id[:8]} | {path.name} | {mse * 1e8:.4f} | "
                 f"({offset[0]:.2e}, {offset[1]:.2e}) | {offset.pow(2).mean() * 1e8:.4f} | "

@@ -87,6 +87,10 @@ class NoiseConfig:
     ``velocity_scale``: per material, a factor on the velocity noise (``velocity_std`` and
     ``random_walk_std``) of that material's particles, e.g. ``{sand: 0.1, snow: 0.1}``; materials
     not named keep the factor 1 (None: every material the same noise, the paper).
+
+    ``clean_fraction``: the share of training states (drawn per state) whose velocities carry no
+    noise, so that the model also sees the clean inputs it is evaluated on (0: every state
+    noisy, the paper). The edge and wall noise are not affected.
     """
 
     kind: str = "gaussian"  # "gaussian" | "random_walk" | "none"
@@ -96,8 +100,14 @@ class NoiseConfig:
     random_walk_std: float = 6.7e-4
     correct_target: bool | list[str] = False
     velocity_scale: dict[str, float] | None = None
+    clean_fraction: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.clean_fraction < 1.0:
+            raise ValueError(
+                f"noise.clean_fraction={self.clean_fraction!r}: the share of states without "
+                "velocity noise lies in [0, 1), e.g. 0.25"
+            )
         if self.kind not in ("gaussian", "random_walk", "none"):
             raise ValueError(
                 f"noise.kind={self.kind!r}: choose 'gaussian', 'random_walk' or 'none'"
@@ -140,7 +150,8 @@ class NoiseConfig:
         return _per_particle(table, material, batch)[:, None]
 
     def scaled(self, fraction: float) -> NoiseConfig:
-        """The same noise with every std multiplied by ``fraction`` (the paper's noise study)."""
+        """The same noise with every std multiplied by ``fraction`` (the paper's noise study),
+        on every state (``clean_fraction`` is a training option)."""
         return NoiseConfig(
             self.kind,
             self.edge_std * fraction,
@@ -234,6 +245,9 @@ def build_graph(
         return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
     factor = 1.0 if noise is None else noise.velocity_factor(material, batch)
+    if noise is not None and noise.clean_fraction > 0 and batch.numel():
+        noisy = torch.rand(int(batch.max()) + 1, generator=generator, device=batch.device)
+        factor = factor * (noisy >= noise.clean_fraction)[batch].to(window.dtype)[:, None, None]
     if noise is not None and noise.kind == "random_walk":
         walk = random_walk_noise(window, noise.random_walk_std * factor, randn_like)
         window = window + walk
