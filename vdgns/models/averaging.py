@@ -1,10 +1,10 @@
 """An exponential moving average of the weights while training (``python -m vdgns.fit
 --ema_decay 0.999``).
 
-With a constant learning rate the weights that training ends on are one draw of a noisy walk:
-two checkpoints 2 500 steps apart can fit a material several times better or worse. The
-average of the last ~1 / (1 - decay) steps' weights is a far steadier estimate of the same fit
-(Polyak averaging); the network and its inputs are unchanged.
+With a constant learning rate the weights that training ends on are one point of a noisy walk;
+the average of the last ~1 / (1 - decay) steps' weights is a steadier estimate of the same fit
+(Polyak averaging), so that validation and checkpoint choice compare fits rather than steps of
+the walk. The network and its inputs are unchanged.
 """
 
 from __future__ import annotations
