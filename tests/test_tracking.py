@@ -70,3 +70,44 @@ def test_modules_of_the_flat_layout_still_import_and_unpickle():
     old_text = text.replace(b"vdgns.data.features", b"vdgns.features")
     assert old_text != text
     assert pickle.loads(old_text) == NoiseConfig(edge_std=0.1)
+
+
+def test_a_run_without_its_logged_model_loads_its_best_checkpoint(
+    tiny_data, tmp_path: Path, monkeypatch
+) -> None:
+    """``load_model`` falls back to the best checkpoint artifact when the logged model is gone,
+    and says what to pass when the checkpoints are gone too."""
+    import shutil
+    from urllib.parse import urlparse
+
+    import torch
+
+    from tests.conftest import fit_run
+    from vdgns.errors import UsageError
+    from vdgns.tracking import checkpoint_artifacts, download_checkpoint, load_model
+
+    monkeypatch.chdir(tmp_path)
+    run_id = fit_run("baseline", tiny_data, tmp_path, evaluate=False)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    names = checkpoint_artifacts(uri, run_id)
+    assert names and all(n.endswith(".ckpt") for n in names) and names == sorted(names)
+    best = next(n for n in names if n.startswith("best"))
+    expected = torch.load(download_checkpoint(uri, run_id, best), weights_only=False)["state_dict"]
+
+    logged = list((tmp_path / "mlruns").rglob("MLmodel"))  # MLflow 3 keeps it beside the run
+    assert len(logged) == 1
+    shutil.rmtree(logged[0].parent)
+    mlflow.set_tracking_uri(uri)
+    with pytest.raises((mlflow.exceptions.MlflowException, OSError)):
+        mlflow.pytorch.load_model(f"runs:/{run_id}/model")
+    model = load_model(uri, run_id)
+    state = model.state_dict()
+    assert state.keys() == expected.keys()
+    assert all(torch.equal(state[k], expected[k]) for k in state)
+
+    run = mlflow.MlflowClient(tracking_uri=uri).get_run(run_id)
+    artifacts = Path(urlparse(run.info.artifact_uri).path)
+    shutil.rmtree(artifacts / "checkpoints")
+    assert checkpoint_artifacts(uri, run_id) == []
+    with pytest.raises(UsageError, match="--checkpoint PATH"):
+        load_model(uri, run_id)

@@ -16,8 +16,6 @@ Usage: python docs/scripts/error_offset.py RUN_ID [RUN_ID ...] [--material sand]
 from __future__ import annotations
 
 import dataclasses
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,35 +30,22 @@ from vdgns.simulate import load_trained_run
 
 def split_error(model, dm, ds, states, videos, noise=None) -> tuple[float, torch.Tensor, float]:
     """(MSE, the mean error vector, the MSE of each state's mean error) over ``states``, with
-    input ``noise`` (a :class:`NoiseConfig`, drawn with seed 0) or clean inputs."""
-    generator = torch.Generator().manual_seed(0) if noise is not None else None
+    input ``noise`` (a :class:`NoiseConfig`, drawn with seed 0, as the noise study draws it) or
+    clean inputs."""
     table = studies._video_table(model, ds)
     errors, owner = [], []
     with torch.no_grad():
-        for index, raw in studies._state_batches(ds, states, videos, studies.MAX_NODES):
-            batch = dm.make_batch(raw, noise, generator, stats=model.stats)
-            p = model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
-            pred = model.predict_acceleration(batch.graph, p)
-            errors.append(pred.double() - batch.graph.target.double())
-            owner.append(torch.as_tensor(index)[batch.graph.batch])
+        for index, err, particle_state in studies.state_errors(
+            model, dm, ds, states, videos, table, noise
+        ):
+            errors.append(err)
+            owner.append(torch.as_tensor(index)[particle_state])
     e, state = torch.cat(errors), torch.cat(owner)
     _, state = torch.unique(state, return_inverse=True)
     n = int(state.max()) + 1
     count = torch.bincount(state, minlength=n).to(e.dtype)[:, None]
     per_state = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, state, e) / count
     return e.pow(2).mean().item(), e.mean(0), per_state[state].pow(2).mean().item()
-
-
-def checkpoints(uri: str, run_id: str) -> list[Path]:
-    """The run's checkpoint artifacts, downloaded (a local store hands out its own files)."""
-    import mlflow
-
-    client = mlflow.MlflowClient(tracking_uri=uri)
-    names = sorted(a.path for a in client.list_artifacts(run_id, "checkpoints"))
-    folder = tempfile.mkdtemp()
-    return [
-        Path(client.download_artifacts(run_id, n, folder)) for n in names if n.endswith(".ckpt")
-    ]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -108,7 +93,8 @@ def main(argv: list[str] | None = None) -> None:
             ]
         )
         videos = ds.draw_videos(states, np.random.default_rng(0))
-        for path in checkpoints(uri, run_id):
+        for name in tracking.checkpoint_artifacts(uri, run_id):
+            path = tracking.download_checkpoint(uri, run_id, name)
             state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
             model.load_state_dict(state)
             mse, offset, per_state = split_error(model, dm, ds, states, videos, noise)

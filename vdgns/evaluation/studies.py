@@ -195,6 +195,35 @@ def _per_state_mean(values: Tensor, batch: Tensor, n_states: int) -> Tensor:
     return total / torch.bincount(batch, minlength=n_states).clamp(min=1)
 
 
+def state_errors(
+    model,
+    dm: VideoStateDataModule,
+    ds: StateDataset,
+    states: np.ndarray,
+    videos: np.ndarray,
+    table: Tensor | None,
+    noise: NoiseConfig | None = None,
+    seed: int = 0,
+    max_nodes: int = MAX_NODES,
+):
+    """Yield ``(index, error, owner)`` per batch of ``states``: ``error`` the ``(N, D)`` float64
+    one-step error of every particle (prediction minus target), ``owner`` its state's position
+    in the batch, ``index`` the batch's positions in ``states``. P = ``table[video trajectory]``
+    (VDGNS) or one-hot; ``noise``: input noise as in training, drawn with ``seed``."""
+    device = _device(model)
+    generator = None
+    if noise is not None and noise.kind != "none":
+        generator = torch.Generator(device=device).manual_seed(seed)
+    with reuse_buffers():  # one edge buffer for every batch: no fresh (E, H) tensor per batch
+        for index, raw in _state_batches(ds, states, videos, max_nodes):
+            batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
+            encoding = (
+                model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
+            )
+            pred = model.predict_acceleration(batch.graph, encoding)
+            yield index, pred.double() - batch.graph.target.double(), batch.graph.batch
+
+
 def _state_mse(
     model,
     dm: VideoStateDataModule,
@@ -207,20 +236,11 @@ def _state_mse(
     max_nodes: int = MAX_NODES,
 ) -> np.ndarray:
     """(S,) one-step MSE of each state; P = ``table[video trajectory]`` (VDGNS) or one-hot."""
-    device = _device(model)
-    generator = None
-    if noise is not None and noise.kind != "none":
-        generator = torch.Generator(device=device).manual_seed(seed)
     out = np.empty(len(states))
-    with reuse_buffers():  # one edge buffer for every batch: no fresh (E, H) tensor per batch
-        for index, raw in _state_batches(ds, states, videos, max_nodes):
-            batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
-            encoding = (
-                model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
-            )
-            pred = model.predict_acceleration(batch.graph, encoding)
-            err = (pred.double() - batch.graph.target.double()).pow(2).mean(1)  # (N,)
-            out[index] = _per_state_mean(err, batch.graph.batch, batch.num_states).cpu().numpy()
+    for index, err, owner in state_errors(
+        model, dm, ds, states, videos, table, noise, seed, max_nodes
+    ):
+        out[index] = _per_state_mean(err.pow(2).mean(1), owner, len(index)).cpu().numpy()
     return out
 
 

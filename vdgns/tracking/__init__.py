@@ -212,10 +212,9 @@ def _load_checkpoint(path: Path, tag: str | None, run_id: str, name: str, device
     return MODELS[kind].load_from_checkpoint(path, map_location=device, weights_only=False, **extra)
 
 
-def _load_checkpoint_artifact(uri: str, run_id: str, tag: str | None, device: str):
-    """The model of the run's best (else last) checkpoint artifact."""
-    import tempfile
-
+def checkpoint_artifacts(uri: str, run_id: str) -> list[str]:
+    """Names of the run's checkpoint artifacts (``checkpoints/*.ckpt``), sorted; [] when it has
+    none or its artifact store cannot be reached."""
     import mlflow
 
     client = mlflow.MlflowClient(tracking_uri=uri)
@@ -223,14 +222,29 @@ def _load_checkpoint_artifact(uri: str, run_id: str, tag: str | None, device: st
         names = [Path(a.path).name for a in client.list_artifacts(run_id, "checkpoints")]
     except Exception:  # noqa: BLE001 - an unreachable artifact store: no checkpoint either
         names = []
-    ckpts = sorted(n for n in names if n.endswith(".ckpt"))
+    return sorted(n for n in names if n.endswith(".ckpt"))
+
+
+def download_checkpoint(uri: str, run_id: str, name: str) -> Path:
+    """The run's checkpoint artifact ``name`` as a local file (a local store hands out its own)."""
+    import tempfile
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    return Path(client.download_artifacts(run_id, f"checkpoints/{name}", tempfile.mkdtemp()))
+
+
+def _load_checkpoint_artifact(uri: str, run_id: str, tag: str | None, device: str):
+    """The model of the run's best (else last) checkpoint artifact."""
+    ckpts = checkpoint_artifacts(uri, run_id)
     if not ckpts:
         raise UsageError(
             f"run {run_id} has no logged model (runs:/{run_id}/model) and no checkpoint "
             f"artifact (runs of `python -m vdgns.fit` log both): pass --checkpoint PATH"
         )
     name = next((n for n in ckpts if n.startswith("best")), ckpts[-1])
-    local = Path(client.download_artifacts(run_id, f"checkpoints/{name}", tempfile.mkdtemp()))
+    local = download_checkpoint(uri, run_id, name)
     return _load_checkpoint(local, tag, run_id, f"checkpoint {name}", device)
 
 
