@@ -1,19 +1,28 @@
-# A training recipe for rollouts that stay physical (docs/results.md, "A tenth of the noise,
-# every target corrected"), for either model:
+# A training recipe for rollouts that stay physical and a VDGNS/baseline ratio within 1.10
+# (docs/results.md, "A tenth of the noise, every target corrected" and "Sand's excess: one
+# constant acceleration on clean inputs"), for either model:
 #   python -m vdgns.fit --model vdgns --config conf/rollout_recipe.yaml
 #   python -m vdgns.fit --model baseline --config conf/rollout_recipe.yaml
-# Four changes to the paper's recipe (conf/fit/default.yaml keeps the paper's):
+# Six changes to the paper's recipe (conf/fit/default.yaml keeps the paper's):
 # * a tenth of the paper's velocity noise, the same for every material, and targets corrected
 #   for it (a_t - n_t: the model learns to undo the noise, so a pile that starts to drift is
 #   pushed back; with clean targets it learns to ignore small velocities);
+# * a quarter of the training states without velocity noise, so that the model also sees the
+#   exactly still inputs of Table 1 (trained on noisy velocities alone, it leaves a constant
+#   acceleration on a still pile free, and that constant wanders between seeds);
 # * the first second (the fall and the impacts) in the training states;
-# * each material's error, within and after the first second, weighted by its own scale.
+# * each material's error, within and after the first second, weighted by its own scale;
+# * the weights that are validated, chosen, tested and logged: an exponential moving average of
+#   the trained ones (decay 0.999 per step).
 # Validation, checkpoint choice, Table 1 and the rollouts stay on the paper's states (t >= 1 s).
+# The recipe before the last two changes: add --ema_decay null --data.noise.clean_fraction 0.
+ema_decay: 0.999
 data:
   train_first_frame: 0
   noise:
     velocity_std: 2.0e-4
     correct_target: true
+    clean_fraction: 0.25
 model:
   material_balance: 1.0
   phase_balance: true

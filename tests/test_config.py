@@ -55,23 +55,26 @@ def test_the_code_defaults_are_the_trained_models():
 
 @pytest.mark.parametrize("model", ["baseline", "vdgns"])
 def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypatch):
-    """``--config conf/rollout_recipe.yaml`` on top of the defaults: the four changes it names,
-    every other noise option and the model's own defaults (VDGNS's material term) as before."""
+    """``--config conf/rollout_recipe.yaml`` on top of the defaults: the six changes it names,
+    every other noise option and the model's own defaults (VDGNS's material term) as before;
+    the two overrides its comment gives take back the last two."""
     from vdgns.fit import build_cli
 
     monkeypatch.setattr("sys.argv", ["vdgns.fit"])
 
     def built(*extra: str):
         cli = build_cli(model, "tiny", ["--data.root", str(tiny_data), *extra])
-        return cli.datamodule, cli.model.hparams
+        return cli.datamodule, cli.model.hparams, cli.config.ema_decay
 
-    (dm, hp), (dm0, hp0) = built("--config", str(CONF / "rollout_recipe.yaml")), built()
+    recipe = ("--config", str(CONF / "rollout_recipe.yaml"))
+    (dm, hp, ema), (dm0, hp0, ema0) = built(*recipe), built()
+    assert (ema, ema0) == (0.999, None)
     assert dm.hparams.train_first_frame == 0 and dm0.hparams.train_first_frame is None
-    assert (dm.noise.velocity_std, dm.noise.correct_target) == (2e-4, True)
-    assert (dm0.noise.velocity_std, dm0.noise.correct_target) == (2e-3, False)
-    changed = {"velocity_std", "correct_target"}
-    assert {k: v for k, v in asdict(dm.noise).items() if k not in changed} == {
-        k: v for k, v in asdict(dm0.noise).items() if k not in changed
+    noise = ("velocity_std", "correct_target", "clean_fraction")
+    assert tuple(getattr(dm.noise, k) for k in noise) == (2e-4, True, 0.25)
+    assert tuple(getattr(dm0.noise, k) for k in noise) == (2e-3, False, 0.0)
+    assert {k: v for k, v in asdict(dm.noise).items() if k not in noise} == {
+        k: v for k, v in asdict(dm0.noise).items() if k not in noise
     }
     weights = ("material_balance", "phase_balance")
     assert tuple(hp[k] for k in weights) == (1.0, True)
@@ -79,6 +82,9 @@ def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypa
     assert {k: v for k, v in hp.items() if k not in weights} == {
         k: v for k, v in hp0.items() if k not in weights
     }
+    dm1, _, ema1 = built(*recipe, "--ema_decay", "null", "--data.noise.clean_fraction", "0")
+    assert ema1 is None and dm1.noise.clean_fraction == 0.0
+    assert (dm1.noise.velocity_std, dm1.noise.correct_target) == (2e-4, True)
 
 
 def test_a_checkpoint_made_before_the_encoder_options_loads_as_table_2(tmp_path):
