@@ -1,4 +1,4 @@
-# A training recipe for rollouts that stay physical and a VDGNS/baseline ratio within 1.10
+# A training recipe for rollouts that stay physical, with the closest VDGNS/baseline ratio measured
 # (docs/results.md, "A tenth of the noise, every target corrected" and "Sand's excess: one
 # constant acceleration on clean inputs"), for either model:
 #   python -m vdgns.fit --model vdgns --config conf/rollout_recipe.yaml
