@@ -224,22 +224,10 @@ def state_errors(
             yield index, pred.double() - batch.graph.target.double(), batch.graph.batch
 
 
-def _state_mse(
-    model,
-    dm: VideoStateDataModule,
-    ds: StateDataset,
-    states: np.ndarray,
-    videos: np.ndarray,
-    table: Tensor | None,
-    noise: NoiseConfig | None = None,
-    seed: int = 0,
-    max_nodes: int = MAX_NODES,
-) -> np.ndarray:
-    """(S,) one-step MSE of each state; P = ``table[video trajectory]`` (VDGNS) or one-hot."""
+def _state_mse(model, dm: VideoStateDataModule, ds: StateDataset, states: np.ndarray, *rest, **kw):
+    """(S,) one-step MSE of each state: :func:`state_errors` (the same arguments) per state."""
     out = np.empty(len(states))
-    for index, err, owner in state_errors(
-        model, dm, ds, states, videos, table, noise, seed, max_nodes
-    ):
+    for index, err, owner in state_errors(model, dm, ds, states, *rest, **kw):
         out[index] = _per_state_mean(err.pow(2).mean(1), owner, len(index)).cpu().numpy()
     return out
 
