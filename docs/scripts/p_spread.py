@@ -2,7 +2,7 @@
 one material?
 
 On every n-th test state, the one-step MSE per material with: each state's class-matched video
-of another trajectory (Table 1's pairing, drawn with seed 0), the state's own trajectory's
+of another trajectory (Table 1's pairing and draw, `studies._one_step`), the state's own trajectory's
 video, and the mean P of the material's test videos (no spread between videos at all). Beside
 it, each material's spread: the mean squared distance of its videos' P from their mean.
 
@@ -51,16 +51,13 @@ def main(argv: list[str] | None = None) -> None:
                 centre = table[rows].mean(0)
                 mean[rows] = centre
                 spread[m] = (table[rows] - centre).pow(2).sum(1).mean().item()
-            cases = {
-                "another video (Table 1)": (
-                    ds.draw_videos(states, np.random.default_rng(0)),
-                    table,
-                ),
-                "its own video": (traj, table),
-                "the material's mean P": (traj, mean),
+            _, _, table1 = studies._one_step(model, dm, ds, table, None, 0, studies.MAX_NODES)
+            rows = {
+                "another video (Table 1)": table1,
+                "its own video": studies._state_mse(model, dm, ds, states, traj, table),
+                "the material's mean P": studies._state_mse(model, dm, ds, states, traj, mean),
             }
-            for name, (videos, t) in cases.items():
-                mse = studies._state_mse(model, dm, ds, states, videos, t)
+            for name, mse in rows.items():
                 cells = [f"{mse[material == k].mean() * 1e8:.4g}" for k in range(len(MATERIALS))]
                 print(f"| {run_id[:8]} | {name} | " + " | ".join(cells) + " |", flush=True)
         print(
