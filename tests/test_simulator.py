@@ -1,6 +1,7 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
-its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``, ``encoding_norm``, models pickled before the newer
-options, and a few hundred training steps lowering the loss."""
+its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``,
+``material_compactness``, ``encoding_norm``, models pickled before the newer options, and a
+few hundred training steps lowering the loss."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 from tests.conftest import bare_trainer, batches, trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
-from vdgns.models.simulator import TABLE2, VDGNS, Baseline
+from vdgns.models.simulator import TABLE2, VDGNS, Baseline, within_share
 
 
 def test_gradients_reach_the_video_encoder(dm):
@@ -165,6 +166,40 @@ def test_material_supervision_trains_p_to_tell_the_material(dm):
     assert "material_head.weight" not in VDGNS(material_supervision=0.0).state_dict()
     with pytest.raises(ValueError, match="material_supervision"):
         VDGNS(material_supervision=-1.0)
+
+
+def test_material_compactness_asks_one_material_for_one_p(dm):
+    """``model.material_compactness``: P's within-material share of variance over the batch's
+    videos, added to the training loss; 0 for materials that each give one P, 1 for groups that
+    share one mean, unchanged by P's scale; evaluation keeps the GNS loss alone."""
+    material = torch.tensor([0, 0, 1, 1, 2])
+    apart = torch.tensor([[1.0, 0], [1, 0], [0, 1], [0, 1], [-1, -1]])
+    assert within_share(apart, material).item() == 0.0
+    same_mean = torch.tensor([[1.0, 0], [-1, 0], [0, 1], [0, -1], [0, 0]])
+    assert abs(within_share(same_mean, material).item() - 1.0) < 1e-6
+    p = torch.randn(8, 4, generator=torch.Generator().manual_seed(0))
+    m = torch.tensor([0, 1, 0, 2, 1, 3, 3, 0])
+    assert abs(within_share(3.0 * p, m) - within_share(p, m)) < 1e-6
+    assert within_share(torch.zeros(3, 4), torch.tensor([0, 1, 1])).item() == 0.0
+
+    L.seed_everything(0)
+    model = VDGNS(material_supervision=0.0, material_compactness=2.0)
+    model.set_stats(dm.stats)
+    batch = dm.make_batch(next(iter(dm.train_dataloader())), dm.noise)
+    model.train()
+    loss, _ = model.model_step(batch)
+    with torch.no_grad():
+        p = model.physical_encoding(batch)
+        pred = model.predict_normalized(batch.graph, p)
+        gns = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2).mean()
+        share = within_share(p, batch.video_material)
+    assert 0 < share < 1
+    assert abs(loss.item() - (gns + 2.0 * share).item()) < 1e-5 * loss.item()
+    model.eval()
+    evaluated, _ = model.model_step(batch)
+    assert abs(evaluated.item() - gns.item()) < 1e-5 * gns.item()
+    with pytest.raises(ValueError, match="material_compactness"):
+        VDGNS(material_compactness=-1.0)
 
 
 def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):

@@ -24,5 +24,6 @@ model:
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
   phase_balance: false        # true (with material_balance): one weight per material within and after the first second
   material_supervision: 1.0   # weight of a cross-entropy telling the paired video's material from P; 0: the paper
+  material_compactness: 0.0   # weight of P's within-material share of variance over the batch's videos; 0: none
   lr: 1.0e-4
   lr_decay: 0.95

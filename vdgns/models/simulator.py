@@ -329,6 +329,18 @@ class Simulator(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
 
+def within_share(encoding: Tensor, material: Tensor) -> Tensor:
+    """Share of the variance of the rows of ``encoding (B, P)`` within the groups ``material
+    (B,)``: sum_i |p_i - mean of i's group|^2 / sum_i |p_i - mean|^2; 0 when there is no
+    variance at all. A group of one row is its own mean."""
+    groups, inverse = torch.unique(material, return_inverse=True)
+    sums = encoding.new_zeros(len(groups), encoding.shape[1]).index_add_(0, inverse, encoding)
+    counts = torch.bincount(inverse, minlength=len(groups)).to(encoding.dtype)
+    within = (encoding - (sums / counts[:, None])[inverse]).pow(2).sum()
+    total = (encoding - encoding.mean(0)).pow(2).sum()
+    return within / total.clamp(min=torch.finfo(encoding.dtype).tiny)
+
+
 class VDGNS(Simulator):
     """Video-Driven GNS: P = VideoEncoder(video of another trajectory of the same material).
 
@@ -348,6 +360,11 @@ class VDGNS(Simulator):
             by the state's material. 1.0: P learns to read the material of videos it never saw
             (docs/results.md); 0: the paper, P learned through the GNS loss alone, which asks P
             for little of the material.
+        material_compactness: weight of the within-material share of P's variance over the
+            batch's videos (the sum of squared distances of each P to its material's mean in
+            the batch, over the same sum to the batch's mean; 0 when every material's videos
+            give one P), added to the training loss: asks the videos of one material for one
+            P. Scale-free, so P cannot meet it by shrinking. 0: no such term.
     """
 
     model_name = "vdgns"
@@ -367,6 +384,7 @@ class VDGNS(Simulator):
         encoding_norm: bool = False,
         phase_balance: bool = False,
         material_supervision: float = 1.0,
+        material_compactness: float = 0.0,
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
@@ -375,6 +393,11 @@ class VDGNS(Simulator):
             raise ValueError(
                 f"model.material_supervision={material_supervision}: choose a weight >= 0 "
                 f"(0: the paper, P learned through the GNS loss alone)"
+            )
+        if material_compactness < 0:
+            raise ValueError(
+                f"model.material_compactness={material_compactness}: choose a weight >= 0 "
+                f"(0: no within-material term)"
             )
         ve = (
             video_encoder
@@ -428,15 +451,28 @@ class VDGNS(Simulator):
 
     def auxiliary_loss(self, batch, encoding: Tensor) -> Tensor | float:
         """In training, ``material_supervision`` x the cross-entropy of a linear classifier of the
-        paired video's material from P (logged as ``train/material_ce``); ``val/loss`` and the
-        checkpoint choice stay the GNS loss alone."""
-        weight = self.option("material_supervision")
-        if not weight or not self.training:
+        paired video's material from P (logged as ``train/material_ce``) and
+        ``material_compactness`` x P's within-material share of variance over the batch
+        (``train/material_within_share``); ``val/loss`` and the checkpoint choice stay the GNS
+        loss alone."""
+        if not self.training:
             return 0.0
-        ce = F.cross_entropy(self.material_head(encoding), batch.video_material)
+        loss = 0.0
+        weight = self.option("material_supervision")
+        if weight:
+            ce = F.cross_entropy(self.material_head(encoding), batch.video_material)
+            self._log_train("train/material_ce", ce, batch)
+            loss = loss + weight * ce
+        weight = self.option("material_compactness")
+        if weight:
+            share = within_share(encoding, batch.video_material)
+            self._log_train("train/material_within_share", share, batch)
+            loss = loss + weight * share
+        return loss
+
+    def _log_train(self, name: str, value: Tensor, batch) -> None:
         if self._trainer is not None:
-            self.log("train/material_ce", ce, batch_size=batch.num_states)
-        return weight * ce
+            self.log(name, value, batch_size=batch.num_states)
 
 
 class Baseline(Simulator):
@@ -477,6 +513,7 @@ OPTIONS_BEFORE = {
     "encoder_lr": None,
     "encoding_norm": False,
     "material_supervision": 0.0,
+    "material_compactness": 0.0,
 }
 
 
