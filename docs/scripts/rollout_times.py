@@ -1,11 +1,13 @@
 """W1 at t = 2, 3 and 3.99 s per material, with and without the walls in the integrator.
 
-    python docs/scripts/rollout_times.py RUN_ID [--trajectories N] [--out FILE.json]
+    python docs/scripts/rollout_times.py RUN_ID [--trajectories N] [--walls both|on|off]
+        [--out FILE.json]
 
 Rolls every test trajectory of the run's data set (or ``N`` of them, balanced over the
-materials) out from t = 1 s with :func:`vdgns.evaluation.studies.rollouts`, once with the walls and once
-without, and prints per material the mean W1 with its 95 % trajectory-bootstrap interval, the
-fraction of particles outside the box and the mean height error at the last frame. Logs
+materials) out from t = 1 s with :func:`vdgns.evaluation.studies.rollouts`, once with the walls
+and once without (``--walls on`` or ``off``: only one), and prints per material the mean W1
+with its 95 % trajectory-bootstrap interval, the fraction of particles outside the box and the
+mean height error at the last frame. Logs
 nothing to MLflow (``vdgns.evaluate`` logs the default rollout, with walls).
 """
 
@@ -31,6 +33,9 @@ def parse_args(argv: list[str] | None = None):
     p = CommandParser("python docs/scripts/rollout_times.py", __doc__.splitlines()[0])
     p.add_option("run_id", help="MLflow run of `python -m vdgns.fit`")
     p.add_option("--trajectories", type=int, default=None, help="default: every test one")
+    p.add_option(
+        "--walls", choices=("both", "on", "off"), default="both", help="which integrators (both)"
+    )
     add_tracking_argument(p)
     p.add_option("--out", type=Path, default=None, help="write the numbers as JSON here")
     return p.parse_args(argv)
@@ -49,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
         + " | outside at 3.99 s | height error at 3.99 s |"
     )
     print("| --- " * (4 + len(TIMES)) + "|")
-    for walls in (True, False):
+    for walls in {"both": (True, False), "on": (True,), "off": (False,)}[args.walls]:
         r = studies.rollouts(model, dm, max_trajectories=args.trajectories, walls=walls, keep=0)
         cols = [int(np.argmin(np.abs(np.asarray(r.time) - t))) for t in TIMES]
         for m, s in r.summary.items():
