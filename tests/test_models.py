@@ -174,11 +174,14 @@ def _output_and_gradients(model: GNS, x, edge_index, edge_attr):
 
 
 def _assert_same_function(run, other) -> None:
-    """Two ``_output_and_gradients`` results equal up to float32 rounding."""
+    """Two ``_output_and_gradients`` results equal up to float32 rounding. A weight gradient
+    sums products over every edge in an order that depends on the CPU and its threads, so its
+    tolerance scales with the gradient's largest entry (1e-5 of it: ~80 float32 epsilons)."""
     (out, grads), (other_out, other_grads) = run, other
     torch.testing.assert_close(out, other_out, atol=1e-6, rtol=1e-5)
     for k in grads:
-        torch.testing.assert_close(grads[k], other_grads[k], atol=1e-6, rtol=1e-5, msg=k)
+        atol = 1e-6 + 1e-5 * float(other_grads[k].abs().max())
+        torch.testing.assert_close(grads[k], other_grads[k], atol=atol, rtol=1e-5, msg=k)
 
 
 def _assert_fast_path_is_the_reference(model: GNS, graph) -> None:
