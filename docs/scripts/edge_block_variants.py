@@ -3,8 +3,8 @@
     python docs/scripts/edge_block_variants.py [--edges 499025] [--nodes 15273] [--rounds 7]
 
 Takes ``edge_range`` from ``vdgns/models/kernels.cpp`` as it is, makes variants of it by text
-substitution (no edge product, no tanh, no stored latents, tiles of 2, 6 or 8 edges instead of
-4), compiles each with ``g++ -O3 -march=native`` into one program, and runs them alternately on
+substitution (no edge product, no tanh, no stored latents, tiles of 1, 2, 4 or 8 edges
+instead of the kernel's: 4 with AVX-512, 1 otherwise), compiles each with ``g++ -O3 -march=native`` into one program, and runs them alternately on
 random latents of the 120-trajectory rollout's shape (width 48, receivers sorted, senders within
 40 nodes of their receiver), one thread. Prints the best of ``--rounds`` per variant. Needs g++;
 docs/benchmarks.md, "2026-12-17, the compiled CPU kernels", reports its numbers.
@@ -23,14 +23,15 @@ SOURCE = Path(__file__).resolve().parents[2] / "vdgns" / "models" / "kernels.cpp
 VARIANTS = {
     "kernel": None,
     "no product": (
-        "for (int64_t k = 0; k < K; ++k) {\n      v16 p[NV];",
-        "for (int64_t k = 0; k < 0; ++k) {\n      v16 p[NV];",
+        "for (int64_t k = 0; k < K; ++k) {\n      vf p[NV];",
+        "for (int64_t k = 0; k < 0; ++k) {\n      vf p[NV];",
     ),
-    "no tanh": ("const v16 h = tanh16(acc[t][v]);", "const v16 h = acc[t][v];"),
-    "no store": ("if (kept != nullptr) save(kept + 16 * v, h);", ""),
-    "tiles of 2": ("constexpr int kTile = 4;", "constexpr int kTile = 2;"),
-    "tiles of 6": ("constexpr int kTile = 4;", "constexpr int kTile = 6;"),
-    "tiles of 8": ("constexpr int kTile = 4;", "constexpr int kTile = 8;"),
+    "no tanh": ("const vf h = tanhv(acc[t][v]);", "const vf h = acc[t][v];"),
+    "no store": ("if (kept != nullptr) save(kept + kW * v, h);", ""),
+    "tiles of 1": ("constexpr int kTile = ", "constexpr int kTile = 1; // "),
+    "tiles of 2": ("constexpr int kTile = ", "constexpr int kTile = 2; // "),
+    "tiles of 4": ("constexpr int kTile = ", "constexpr int kTile = 4; // "),
+    "tiles of 8": ("constexpr int kTile = ", "constexpr int kTile = 8; // "),
 }
 
 MAIN = r"""
@@ -68,7 +69,9 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=7)
     args = p.parse_args()
     text = SOURCE.read_text()
-    body = text[text.index("typedef float v16") : text.index("template <int NV>\nvoid run_block")]
+    body = text[
+        text.index("#if defined(__AVX512F__)") : text.index("template <int H16>\nvoid run_block")
+    ]
     program = "#include <algorithm>\n#include <cstdint>\n#include <cstring>\n#include <vector>\n"
     calls, prints = [], []
     for v, (name, change) in enumerate(VARIANTS.items()):

@@ -27,8 +27,10 @@
 // cost at once and only a few need an augmenting path. The value is the optimum, as from any
 // exact solver (the plan may differ where several plans have the same cost).
 //
-// Vectors use the compiler's generic vector types (GCC and Clang lower them to the machine's
-// SIMD width: AVX-512, AVX2, NEON); edge widths are multiples of 16 floats.
+// Vectors use the compiler's generic vector types at the machine's SIMD width: 16 floats with
+// AVX-512, 8 otherwise (AVX2, NEON pairs). Wider generic vectors than the hardware's are lowered
+// piece by piece and spill the tile's accumulators (5x slower than eager torch on an AVX2 CPU).
+// Edge widths are multiples of 16 floats.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -43,31 +45,38 @@
 
 namespace {
 
-typedef float v16 __attribute__((vector_size(64)));
+#if defined(__AVX512F__)
+constexpr int kW = 16;  // floats per vector
+constexpr int kTile = 4;  // edges per tile: kTile x (H / kW) accumulators stay in registers
+#else
+constexpr int kW = 8;
+constexpr int kTile = 1;  // 6 accumulators and 6 product rows of width 48 fill 12 of 16 ymm
+#endif
+typedef float vf __attribute__((vector_size(4 * kW)));
 
-inline v16 load(const float* p) {
-  v16 v;
+inline vf load(const float* p) {
+  vf v;
   std::memcpy(&v, p, sizeof v);
   return v;
 }
-inline void save(float* p, v16 v) { std::memcpy(p, &v, sizeof v); }
-inline v16 splat(float a) { return v16{} + a; }
+inline void save(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+inline vf splat(float a) { return vf{} + a; }
 
 // tanh to float precision: x * p(x^2) / q(x^2), a rational minimax fit on [-7.9, 7.9] (the
 // coefficients of Eigen's fast float tanh), clamped outside, where tanh is 1 in float.
-inline v16 tanh16(v16 x) {
-  const v16 hi = splat(7.90531110763549805f), lo = -hi;
+inline vf tanhv(vf x) {
+  const vf hi = splat(7.90531110763549805f), lo = -hi;
   x = x < hi ? x : hi;
   x = x > lo ? x : lo;
-  const v16 x2 = x * x;
-  v16 p = splat(-2.76076847742355e-16f);
+  const vf x2 = x * x;
+  vf p = splat(-2.76076847742355e-16f);
   p = p * x2 + 2.00018790482477e-13f;
   p = p * x2 + -8.60467152213735e-11f;
   p = p * x2 + 5.12229709037114e-08f;
   p = p * x2 + 1.48572235717979e-05f;
   p = p * x2 + 6.37261928875436e-04f;
   p = p * x2 + 4.89352455891786e-03f;
-  v16 q = splat(1.19825839466702e-06f);
+  vf q = splat(1.19825839466702e-06f);
   q = q * x2 + 1.18534705686654e-04f;
   q = q * x2 + 2.26843463243900e-03f;
   q = q * x2 + 4.89352518554385e-03f;
@@ -88,42 +97,41 @@ struct Block {
   int64_t k, kin;
 };
 
-constexpr int kTile = 4;   // edges per tile: kTile x NV accumulators stay in registers
 constexpr int kMaxK = 256; // widest edge input
 
-template <int NV>
+template <int H16>
 void edge_range(const Block& b, int64_t e0, int64_t e1) {
-  constexpr int H = 16 * NV;
+  constexpr int H = 16 * H16, NV = H / kW;
   const int64_t K = b.k;
   alignas(64) float x[kTile][kMaxK];
   for (int64_t e = e0; e < e1; e += kTile) {
     const int n = static_cast<int>(std::min<int64_t>(kTile, e1 - e));
-    v16 acc[kTile][NV];
+    vf acc[kTile][NV];
     for (int t = 0; t < kTile; ++t) {
       if (t >= n) {  // a short last tile: zero rows, computed and dropped
         std::memset(x[t], 0, sizeof(float) * K);
-        for (int v = 0; v < NV; ++v) acc[t][v] = v16{};
+        for (int v = 0; v < NV; ++v) acc[t][v] = vf{};
         continue;
       }
       const float* s = b.sender + b.senders[e + t] * H;
       const float* r = b.receiver + b.receivers[e + t] * H;
-      for (int v = 0; v < NV; ++v) acc[t][v] = load(s + 16 * v) + load(r + 16 * v);
+      for (int v = 0; v < NV; ++v) acc[t][v] = load(s + kW * v) + load(r + kW * v);
       if (b.pre_weight != nullptr) {  // x = tanh(W0 a + b0), K a multiple of 16
         const float* a = b.src + (e + t) * b.kin;
-        for (int64_t c = 0; c < K; c += 16) {
-          v16 h = load(b.pre_bias + c);
+        for (int64_t c = 0; c < K; c += kW) {
+          vf h = load(b.pre_bias + c);
           for (int64_t m = 0; m < b.kin; ++m) h += splat(a[m]) * load(b.pre_weight + m * K + c);
-          save(x[t] + c, tanh16(h));
+          save(x[t] + c, tanhv(h));
         }
       } else {
         std::memcpy(x[t], b.src + (e + t) * K, sizeof(float) * K);
       }
     }
     for (int64_t k = 0; k < K; ++k) {
-      v16 p[NV];
-      for (int v = 0; v < NV; ++v) p[v] = load(b.product + k * H + 16 * v);
+      vf p[NV];
+      for (int v = 0; v < NV; ++v) p[v] = load(b.product + k * H + kW * v);
       for (int t = 0; t < kTile; ++t) {
-        const v16 a = splat(x[t][k]);
+        const vf a = splat(x[t][k]);
         for (int v = 0; v < NV; ++v) acc[t][v] += a * p[v];
       }
     }
@@ -131,18 +139,18 @@ void edge_range(const Block& b, int64_t e0, int64_t e1) {
       float* out = b.summed + b.receivers[e + t] * H;
       float* kept = b.store == nullptr ? nullptr : b.store + (e + t) * H;
       for (int v = 0; v < NV; ++v) {
-        const v16 h = tanh16(acc[t][v]);
-        if (kept != nullptr) save(kept + 16 * v, h);
-        save(out + 16 * v, load(out + 16 * v) + h);
+        const vf h = tanhv(acc[t][v]);
+        if (kept != nullptr) save(kept + kW * v, h);
+        save(out + kW * v, load(out + kW * v) + h);
       }
     }
   }
 }
 
-template <int NV>
+template <int H16>
 void run_block(const Block& b, const int64_t* crow, int64_t n_nodes) {
   at::parallel_for(0, n_nodes, 64, [&](int64_t n0, int64_t n1) {
-    edge_range<NV>(b, crow[n0], crow[n1]);
+    edge_range<H16>(b, crow[n0], crow[n1]);
   });
 }
 
