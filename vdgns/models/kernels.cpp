@@ -29,7 +29,7 @@
 //
 // Vectors use the compiler's generic vector types at the machine's SIMD width: 16 floats with
 // AVX-512, 8 otherwise (AVX2, NEON pairs). Wider generic vectors than the hardware's are lowered
-// piece by piece and spill the tile's accumulators (5x slower than eager torch on an AVX2 CPU).
+// piece by piece and spill the tile's accumulators (docs/benchmarks.md, "an AVX2 CPU").
 // Edge widths are multiples of 16 floats.
 
 #include <ATen/ATen.h>
