@@ -4,10 +4,12 @@
 
 Takes ``edge_range`` from ``vdgns/models/kernels.cpp`` as it is, makes variants of it by text
 substitution (no edge product, no tanh, no stored latents, tiles of 1, 2, 4 or 8 edges
-instead of the kernel's: 4 with AVX-512, 1 otherwise), compiles each with ``g++ -O3 -march=native`` into one program, and runs them alternately on
-random latents of the 120-trajectory rollout's shape (width 48, receivers sorted, senders within
-40 nodes of their receiver), one thread. Prints the best of ``--rounds`` per variant. Needs g++;
-docs/benchmarks.md, "2026-12-17, the compiled CPU kernels", reports its numbers.
+instead of the kernel's: 4 with AVX-512, 1 otherwise), compiles each with
+``g++ -O3 -march=native`` into one program, and runs them alternately on random latents of the
+120-trajectory rollout's shape (width 48, receivers sorted, senders within 40 nodes of their
+receiver), one thread. Prints the best of ``--rounds`` per variant. Needs g++;
+docs/benchmarks.md, "2026-12-17, the compiled CPU kernels" and "2026-12-18, an AVX2 CPU",
+reports its numbers.
 """
 
 from __future__ import annotations
