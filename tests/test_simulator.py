@@ -1,6 +1,6 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
 its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``,
-``material_compactness``, ``encoding_norm``, models pickled before the newer options, and a
+``material_compactness``, ``material_centre``, ``encoding_norm``, models pickled before the newer options, and a
 few hundred training steps lowering the loss."""
 
 from __future__ import annotations
@@ -13,7 +13,15 @@ import torch
 from tests.conftest import bare_trainer, batches, trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
-from vdgns.models.simulator import TABLE2, VDGNS, Baseline, within_share
+from vdgns.models.simulator import (
+    CENTRE_DECAY,
+    TABLE2,
+    VDGNS,
+    Baseline,
+    centre_distance,
+    update_centres,
+    within_share,
+)
 
 
 def test_gradients_reach_the_video_encoder(dm):
@@ -200,6 +208,81 @@ def test_material_compactness_asks_one_material_for_one_p(dm):
     assert abs(evaluated.item() - gns.item()) < 1e-5 * gns.item()
     with pytest.raises(ValueError, match="material_compactness"):
         VDGNS(material_compactness=-1.0)
+
+
+def test_material_centre_pulls_every_video_to_its_materials_running_mean(dm):
+    """``model.material_centre``: each video's squared distance to its material's running mean
+    P over the mean squared distance between the means; every video counts, even one alone in
+    the batch; unchanged by P's scale; the centres follow the batches; evaluation keeps the GNS
+    loss alone and the centres still."""
+    centres = torch.tensor([[1.0, 0], [0, 1], [-1, -1], [0, 0]])
+    seen = torch.tensor([True, True, True, False])
+    gaps = torch.cdist(centres[:3], centres[:3]).pow(2).sum() / 6
+    material = torch.tensor([0, 1, 2, 3])
+    at_centres = centres.clone()
+    assert centre_distance(at_centres, material, centres, seen).item() == 0.0
+    lone = torch.tensor([[1.0, 1.0]])  # one video of material 0, 1 away from its centre
+    d = centre_distance(lone, torch.tensor([0]), centres, seen)
+    assert abs(d.item() - 1.0 / gaps.item()) < 1e-6
+    p = torch.randn(6, 2, generator=torch.Generator().manual_seed(0))
+    m = torch.tensor([0, 1, 2, 0, 1, 3])
+    assert (
+        abs(centre_distance(3 * p, m, 3 * centres, seen) - centre_distance(p, m, centres, seen))
+        < 1e-6
+    )
+    one = torch.tensor([True, False, False, False])
+    assert centre_distance(p, m, centres, one).item() == 0.0  # one centre: no scale yet
+
+    c, s = torch.zeros(4, 2), torch.zeros(4, dtype=bool)
+    update_centres(c, s, torch.tensor([[1.0, 2], [3, 4], [5, 6]]), torch.tensor([0, 0, 2]), 0.9)
+    assert torch.equal(s, torch.tensor([True, False, True, False]))
+    assert torch.allclose(c[0], torch.tensor([2.0, 3])) and torch.allclose(
+        c[2], torch.tensor([5.0, 6])
+    )
+    update_centres(c, s, torch.tensor([[12.0, 13]]), torch.tensor([0]), 0.9)
+    assert torch.allclose(c[0], torch.tensor([3.0, 4])) and torch.allclose(
+        c[2], torch.tensor([5.0, 6])
+    )
+
+    L.seed_everything(0)
+    model = VDGNS(material_supervision=0.0, material_centre=2.0)
+    model.set_stats(dm.stats)
+    assert "material_centres" in model.state_dict()
+    assert "material_centres" not in VDGNS().state_dict()
+    batch = dm.make_batch(next(iter(dm.train_dataloader())), dm.noise)
+    model.train()
+    with torch.no_grad():
+        p = model.physical_encoding(batch)
+        pred = model.predict_normalized(batch.graph, p)
+        gns = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2).mean()
+    first, _ = model.model_step(batch)  # no centres yet: the GNS loss alone, then the centres
+    assert abs(first.item() - gns.item()) < 1e-5 * gns.item()
+    present = torch.unique(batch.video_material)
+    assert len(present) >= 2 and model.material_centre_seen[present].all()
+    held = model.material_centres.clone()
+    distance = centre_distance(p, batch.video_material, held, model.material_centre_seen)
+    assert distance > 0
+    second, _ = model.model_step(batch)
+    assert abs(second.item() - (gns + 2.0 * distance).item()) < 1e-5 * second.item()
+    assert torch.allclose(model.material_centres, held, atol=1e-6)  # the same videos again
+    shifted = p + 1.0
+    update_centres(
+        model.material_centres,
+        model.material_centre_seen,
+        shifted,
+        batch.video_material,
+        CENTRE_DECAY,
+    )
+    assert torch.allclose(
+        model.material_centres[present], held[present] + (1 - CENTRE_DECAY), atol=1e-6
+    )
+    held = model.material_centres.clone()
+    model.eval()
+    evaluated, _ = model.model_step(batch)
+    assert abs(evaluated.item() - gns.item()) < 1e-5 * gns.item()
+    assert torch.equal(model.material_centres, held)
+    with pytest.raises(ValueError, match="material_centre"):
+        VDGNS(material_centre=-1.0)
 
 
 def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):

@@ -22,6 +22,9 @@ LOSSES = ("normalized", "raw")
 #: Variance floor of ``VDGNS(encoding_norm=True)``: P is standardised down to a spread of 1e-4
 #: (BatchNorm's default 1e-5 would leave a P of spread 1e-3 at a third of unit variance).
 ENCODING_NORM_EPS = 1e-8
+#: Per-step decay of ``VDGNS(material_centre=...)``'s running mean P of each material: a centre
+#: follows the last ~100 training steps (~200 videos of each material at batch 8).
+CENTRE_DECAY = 0.99
 
 
 @dataclass
@@ -341,6 +344,40 @@ def within_share(encoding: Tensor, material: Tensor) -> Tensor:
     return within / total.clamp(min=torch.finfo(encoding.dtype).tiny)
 
 
+def centre_distance(encoding: Tensor, material: Tensor, centres: Tensor, seen: Tensor) -> Tensor:
+    """Mean over the rows of ``encoding (B, P)`` of the squared distance to their material's
+    centre (``centres (M, P)``, held fixed), over the mean squared distance between two distinct
+    centres: scale-free, and every row counts however many of its material the batch holds.
+    Rows whose material has no centre yet (``seen (M,)`` false) and a batch with fewer than two
+    centres give 0."""
+    known = seen[material]
+    if seen.sum() < 2 or not known.any():
+        return encoding.new_zeros(())
+    c = centres[seen]
+    gaps = (c[:, None] - c[None]).pow(2).sum(-1)
+    n = len(c)
+    between = gaps.sum() / (n * (n - 1))
+    within = (encoding[known] - centres[material[known]]).pow(2).sum(1).mean()
+    return within / between.clamp(min=torch.finfo(encoding.dtype).tiny)
+
+
+@torch.no_grad()
+def update_centres(
+    centres: Tensor, seen: Tensor, encoding: Tensor, material: Tensor, decay: float
+) -> None:
+    """Move each material's centre toward the mean of its rows of ``encoding`` (an exponential
+    moving average with ``decay`` per call; a material's first rows set its centre)."""
+    m = len(centres)
+    sums = encoding.new_zeros(m, encoding.shape[1]).index_add_(0, material, encoding)
+    counts = torch.bincount(material, minlength=m)
+    present = counts > 0
+    means = sums[present] / counts[present, None].to(encoding.dtype)
+    old = centres[present]
+    first = ~seen[present]
+    centres[present] = torch.where(first[:, None], means, decay * old + (1 - decay) * means)
+    seen |= present
+
+
 class VDGNS(Simulator):
     """Video-Driven GNS: P = VideoEncoder(video of another trajectory of the same material).
 
@@ -365,6 +402,12 @@ class VDGNS(Simulator):
             the batch, over the same sum to the batch's mean; 0 when every material's videos
             give one P), added to the training loss: asks the videos of one material for one
             P. Scale-free, so P cannot meet it by shrinking. 0: no such term.
+        material_centre: weight of a centre loss: each training video's squared distance from
+            a running mean P of its material (over the last ~100 steps, :data:`CENTRE_DECAY`),
+            over the mean squared distance between the materials' running means. Unlike
+            ``material_compactness``, every video counts, however many videos of its material
+            the batch holds, and the spread is measured against fixed centres, so it cannot be
+            met by moving the batch's materials apart. 0: no such term.
     """
 
     model_name = "vdgns"
@@ -385,6 +428,7 @@ class VDGNS(Simulator):
         phase_balance: bool = False,
         material_supervision: float = 1.0,
         material_compactness: float = 0.0,
+        material_centre: float = 0.0,
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
@@ -399,6 +443,10 @@ class VDGNS(Simulator):
                 f"model.material_compactness={material_compactness}: choose a weight >= 0 "
                 f"(0: no within-material term)"
             )
+        if material_centre < 0:
+            raise ValueError(
+                f"model.material_centre={material_centre}: choose a weight >= 0 (0: no centre loss)"
+            )
         ve = (
             video_encoder
             if isinstance(video_encoder, VideoEncoderConfig)
@@ -410,6 +458,9 @@ class VDGNS(Simulator):
             self.encoding_norm = nn.BatchNorm1d(encoding_dim, eps=ENCODING_NORM_EPS, affine=False)
         if material_supervision:  # only then, so checkpoints without it keep their keys
             self.material_head = nn.Linear(encoding_dim, len(MATERIALS))
+        if material_centre:  # only then, so checkpoints without it keep their keys
+            self.register_buffer("material_centres", torch.zeros(len(MATERIALS), encoding_dim))
+            self.register_buffer("material_centre_seen", torch.zeros(len(MATERIALS), dtype=bool))
 
     def param_groups(self) -> list[dict]:
         """One group at ``lr``, or with ``encoder_lr`` the video encoder in a group of its own
@@ -453,8 +504,9 @@ class VDGNS(Simulator):
         """In training, ``material_supervision`` x the cross-entropy of a linear classifier of the
         paired video's material from P (logged as ``train/material_ce``) and
         ``material_compactness`` x P's within-material share of variance over the batch
-        (``train/material_within_share``); ``val/loss`` and the checkpoint choice stay the GNS
-        loss alone."""
+        (``train/material_within_share``) and ``material_centre`` x the centre loss
+        (``train/material_centre_distance``), whose running centres then move toward the batch;
+        ``val/loss`` and the checkpoint choice stay the GNS loss alone."""
         if not self.training:
             return 0.0
         loss = 0.0
@@ -468,6 +520,13 @@ class VDGNS(Simulator):
             share = within_share(encoding, batch.video_material)
             self._log_train("train/material_within_share", share, batch)
             loss = loss + weight * share
+        weight = self.option("material_centre")
+        if weight:
+            centres, seen = self.material_centres, self.material_centre_seen
+            distance = centre_distance(encoding, batch.video_material, centres, seen)
+            self._log_train("train/material_centre_distance", distance, batch)
+            loss = loss + weight * distance
+            update_centres(centres, seen, encoding.detach(), batch.video_material, CENTRE_DECAY)
         return loss
 
     def _log_train(self, name: str, value: Tensor, batch) -> None:
@@ -514,6 +573,7 @@ OPTIONS_BEFORE = {
     "encoding_norm": False,
     "material_supervision": 0.0,
     "material_compactness": 0.0,
+    "material_centre": 0.0,
 }
 
 
