@@ -212,26 +212,22 @@ def test_material_compactness_asks_one_material_for_one_p(dm):
 
 def test_material_centre_pulls_every_video_to_its_materials_running_mean(dm):
     """``model.material_centre``: each video's squared distance to its material's running mean
-    P over the mean squared distance between the means; every video counts, even one alone in
-    the batch; unchanged by P's scale; the centres follow the batches; evaluation keeps the GNS
-    loss alone and the centres still."""
+    P as the GNS's first layer reads P; every video counts, even one alone in the batch; the
+    centres follow the batches; the term moves P, not the GNS; evaluation keeps the GNS loss
+    alone and the centres still."""
     centres = torch.tensor([[1.0, 0], [0, 1], [-1, -1], [0, 0]])
     seen = torch.tensor([True, True, True, False])
-    gaps = torch.cdist(centres[:3], centres[:3]).pow(2).sum() / 6
+    reads = torch.tensor([[2.0, 0], [0, 1], [1, 1]])  # (H, P)
     material = torch.tensor([0, 1, 2, 3])
-    at_centres = centres.clone()
-    assert centre_distance(at_centres, material, centres, seen).item() == 0.0
-    lone = torch.tensor([[1.0, 1.0]])  # one video of material 0, 1 away from its centre
-    d = centre_distance(lone, torch.tensor([0]), centres, seen)
-    assert abs(d.item() - 1.0 / gaps.item()) < 1e-6
-    p = torch.randn(6, 2, generator=torch.Generator().manual_seed(0))
-    m = torch.tensor([0, 1, 2, 0, 1, 3])
-    assert (
-        abs(centre_distance(3 * p, m, 3 * centres, seen) - centre_distance(p, m, centres, seen))
-        < 1e-6
-    )
-    one = torch.tensor([True, False, False, False])
-    assert centre_distance(p, m, centres, one).item() == 0.0  # one centre: no scale yet
+    assert centre_distance(centres.clone(), material, centres, seen, reads).item() == 0.0
+    lone = torch.tensor([[1.0, 1.0]])  # one video of material 0, (0, 1) from its centre
+    assert centre_distance(lone, torch.tensor([0]), centres, seen, reads).item() == 2.0
+    wide = torch.tensor([[2.0, 0.0], [9.0, 9.0]])  # (1, 0) off: read twice; material 3: no centre
+    assert centre_distance(wide, torch.tensor([0, 3]), centres, seen, reads).item() == 2.5
+    blind = torch.tensor([[0.0, 0], [0, 0], [0, 0]])
+    assert centre_distance(lone, torch.tensor([0]), centres, seen, blind).item() == 0.0
+    none = torch.zeros(4, dtype=bool)
+    assert centre_distance(lone, torch.tensor([0]), centres, none, reads).item() == 0.0
 
     c, s = torch.zeros(4, 2), torch.zeros(4, dtype=bool)
     update_centres(c, s, torch.tensor([[1.0, 2], [3, 4], [5, 6]]), torch.tensor([0, 0, 2]), 0.9)
@@ -260,10 +256,24 @@ def test_material_centre_pulls_every_video_to_its_materials_running_mean(dm):
     present = torch.unique(batch.video_material)
     assert len(present) >= 2 and model.material_centre_seen[present].all()
     held = model.material_centres.clone()
-    distance = centre_distance(p, batch.video_material, held, model.material_centre_seen)
+    reads = model.gns.node_encoder.linears[0].weight[:, -4:]
+    distance = centre_distance(p, batch.video_material, held, model.material_centre_seen, reads)
     assert distance > 0
     second, _ = model.model_step(batch)
     assert abs(second.item() - (gns + 2.0 * distance).item()) < 1e-5 * second.item()
+    model.zero_grad()
+    term = centre_distance(
+        model.physical_encoding(batch),
+        batch.video_material,
+        held,
+        model.material_centre_seen,
+        reads,
+    )
+    term.backward()
+    assert model.gns.node_encoder.linears[0].weight.grad is None  # the GNS is not moved
+    assert any(
+        q.grad is not None and q.grad.abs().sum() > 0 for q in model.video_encoder.parameters()
+    )
     assert torch.allclose(model.material_centres, held, atol=1e-6)  # the same videos again
     shifted = p + 1.0
     update_centres(

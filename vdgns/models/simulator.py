@@ -344,21 +344,18 @@ def within_share(encoding: Tensor, material: Tensor) -> Tensor:
     return within / total.clamp(min=torch.finfo(encoding.dtype).tiny)
 
 
-def centre_distance(encoding: Tensor, material: Tensor, centres: Tensor, seen: Tensor) -> Tensor:
-    """Mean over the rows of ``encoding (B, P)`` of the squared distance to their material's
-    centre (``centres (M, P)``, held fixed), over the mean squared distance between two distinct
-    centres: scale-free, and every row counts however many of its material the batch holds.
-    Rows whose material has no centre yet (``seen (M,)`` false) and a batch with fewer than two
-    centres give 0."""
+def centre_distance(
+    encoding: Tensor, material: Tensor, centres: Tensor, seen: Tensor, weight: Tensor
+) -> Tensor:
+    """Mean over the rows of ``encoding (B, P)`` of ``|weight (p - c)|^2``, ``c`` the row's
+    material's centre (``centres (M, P)``, held fixed), ``weight (H, P)`` held fixed: the squared
+    distance from the centre as the layer ``weight`` reads P. Rows whose material has no centre
+    yet (``seen (M,)`` false) count 0."""
     known = seen[material]
-    if seen.sum() < 2 or not known.any():
+    if not known.any():
         return encoding.new_zeros(())
-    c = centres[seen]
-    gaps = (c[:, None] - c[None]).pow(2).sum(-1)
-    n = len(c)
-    between = gaps.sum() / (n * (n - 1))
-    within = (encoding[known] - centres[material[known]]).pow(2).sum(1).mean()
-    return within / between.clamp(min=torch.finfo(encoding.dtype).tiny)
+    gap = encoding[known] - centres[material[known]]
+    return (gap @ weight.detach().T).pow(2).sum(1).sum() / len(encoding)
 
 
 @torch.no_grad()
@@ -402,12 +399,13 @@ class VDGNS(Simulator):
             the batch, over the same sum to the batch's mean; 0 when every material's videos
             give one P), added to the training loss: asks the videos of one material for one
             P. Scale-free, so P cannot meet it by shrinking. 0: no such term.
-        material_centre: weight of a centre loss: each training video's squared distance from
-            a running mean P of its material (over the last ~100 steps, :data:`CENTRE_DECAY`),
-            over the mean squared distance between the materials' running means. Unlike
-            ``material_compactness``, every video counts, however many videos of its material
-            the batch holds, and the spread is measured against fixed centres, so it cannot be
-            met by moving the batch's materials apart. 0: no such term.
+        material_centre: weight of a centre loss in the GNS's units: each training video's
+            squared distance from a running mean P of its material (over the last ~100 steps,
+            :data:`CENTRE_DECAY`), as the GNS's first layer reads P (``|W_P (p - c)|^2``, W_P
+            the node encoder's weights on P, held fixed in this term: it moves P, not the GNS).
+            Unlike ``material_compactness``, every video counts, however many videos of its
+            material the batch holds, and the spread is measured in the units the GNS answers,
+            so it cannot be met by moving the materials apart. 0: no such term.
     """
 
     model_name = "vdgns"
@@ -523,7 +521,8 @@ class VDGNS(Simulator):
         weight = self.option("material_centre")
         if weight:
             centres, seen = self.material_centres, self.material_centre_seen
-            distance = centre_distance(encoding, batch.video_material, centres, seen)
+            reads_p = self.gns.node_encoder.linears[0].weight[:, -encoding.shape[1] :]
+            distance = centre_distance(encoding, batch.video_material, centres, seen, reads_p)
             self._log_train("train/material_centre_distance", distance, batch)
             loss = loss + weight * distance
             update_centres(centres, seen, encoding.detach(), batch.video_material, CENTRE_DECAY)
