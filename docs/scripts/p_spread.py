@@ -4,7 +4,9 @@ one material?
 On every n-th test state, the one-step MSE per material with: each state's class-matched video
 of another trajectory (Table 1's pairing and draw, `studies._one_step`), the state's own trajectory's
 video, and the mean P of the material's test videos (no spread between videos at all). Beside
-it, each material's spread: the mean squared distance of its videos' P from their mean.
+it, each material's spread: the mean squared distance of its videos' P from their mean, in P's
+units and as the GNS's first layer reads P (``|W_P (p - c)|^2``, W_P the node encoder's
+weights on P: the units of `model.material_centre`).
 
 Usage: python docs/scripts/p_spread.py RUN_ID [RUN_ID ...] [--stride N]
 """
@@ -45,12 +47,14 @@ def main(argv: list[str] | None = None) -> None:
         with torch.no_grad():
             table = studies._video_table(model, ds)
             mean = torch.zeros_like(table)
-            spread = {}
+            spread, read = {}, {}
+            reads_p = model.gns.node_encoder.linears[0].weight[:, -table.shape[1] :]
             for k, m in enumerate(MATERIALS):
                 rows = torch.as_tensor(np.flatnonzero(ds.material_index == k))
                 centre = table[rows].mean(0)
                 mean[rows] = centre
                 spread[m] = (table[rows] - centre).pow(2).sum(1).mean().item()
+                read[m] = ((table[rows] - centre) @ reads_p.T).pow(2).sum(1).mean().item()
             _, _, table1 = studies._one_step(model, dm, ds, table, None, 0, studies.MAX_NODES)
             rows = {
                 "another video (Table 1)": table1,
@@ -63,6 +67,11 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"| {run_id[:8]} | spread of P | "
             + " | ".join(f"{spread[m]:.3g}" for m in MATERIALS)
+            + " |"
+        )
+        print(
+            f"| {run_id[:8]} | spread as the GNS reads P | "
+            + " | ".join(f"{read[m]:.3g}" for m in MATERIALS)
             + " |"
         )
 
