@@ -96,6 +96,42 @@ def test_gaussian_noise_with_corrected_target(dm):
     assert NoiseConfig(correct_target=True).scaled(0.5).correct_target
 
 
+def test_a_graphs_edges_serve_the_same_window_under_gaussian_noise(dm):
+    """``edge_index=``: a graph built with the edges of another graph of the same window (the
+    noise study's levels) equals the one with its own neighbour search where the noise leaves
+    the positions (Gaussian), draw for draw; the random walk moves them and is refused."""
+    ds = dm.dataset("test")
+    raw = collate([ds[i * 7] for i in range(6)])
+    clean = build_graph(raw["window"], raw["batch"], dm.stats, raw["target"])
+    noise = NoiseConfig(kind="gaussian", edge_std=0.05, wall_std=0.01)
+    own = build_graph(
+        raw["window"],
+        raw["batch"],
+        dm.stats,
+        raw["target"],
+        noise,
+        torch.Generator().manual_seed(3),
+    )
+    given = build_graph(
+        raw["window"],
+        raw["batch"],
+        dm.stats,
+        raw["target"],
+        noise,
+        torch.Generator().manual_seed(3),
+        edge_index=clean.edge_index,
+    )
+    assert not torch.equal(own.edge_attr, clean.edge_attr)  # the edge features are noisy
+    for name in ("x", "edge_index", "edge_attr", "target", "velocity", "position"):
+        assert torch.equal(getattr(own, name), getattr(given, name)), name
+    walk = NoiseConfig(kind="random_walk")
+    assert walk.moves_positions and not noise.moves_positions
+    with pytest.raises(ValueError, match="random_walk.*edge_index"):
+        build_graph(
+            raw["window"], raw["batch"], dm.stats, raw["target"], walk, edge_index=clean.edge_index
+        )
+
+
 @pytest.mark.parametrize("kind", ["gaussian", "random_walk"])
 def test_velocity_noise_scaled_per_material(dm, kind):
     """``velocity_scale``: the velocity noise of a material's particles is multiplied by its factor

@@ -237,11 +237,14 @@ class VideoStateDataModule(L.LightningDataModule):
         noise: NoiseConfig | None = None,
         generator: torch.Generator | None = None,
         stats: Stats | None = None,
+        edge_index: Tensor | None = None,
     ) -> Batch:
         """Graph features (with ``noise`` if given) of a collated batch, on its device.
 
         ``stats``: the normalisation statistics of the graph, the model's (``model.stats``, saved
         with it) wherever there is a model; None: this data set's own (``metadata.json``).
+        ``edge_index``: the edges of a graph of the same batch built before, where ``noise``
+        leaves the positions as they are (:func:`vdgns.data.features.build_graph`).
         """
         stats = self.stats_on(raw["window"].device) if stats is None else stats
         graph = build_graph(
@@ -252,6 +255,7 @@ class VideoStateDataModule(L.LightningDataModule):
             noise=noise,
             generator=generator,
             material=raw["material"],
+            edge_index=edge_index,
         )
         return Batch(
             graph=graph,

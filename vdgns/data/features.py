@@ -128,6 +128,12 @@ class NoiseConfig:
                 f"of materials {MATERIALS} (gaussian noise only), e.g. [sand, snow]"
             )
 
+    @property
+    def moves_positions(self) -> bool:
+        """Whether the noise changes the input positions (and with them the graph's edges):
+        the random walk does; the Gaussian noise is on the velocities, walls and edge features."""
+        return self.kind == "random_walk"
+
     def velocity_factor(self, material: Tensor | None, batch: Tensor) -> Tensor | float:
         """(N, 1, 1) velocity-noise factor of each particle, from the class index ``material``
         (S,) of its state ``batch`` (N,); 1.0 without ``velocity_scale``."""
@@ -232,14 +238,22 @@ def build_graph(
     noise: NoiseConfig | None = None,
     generator: torch.Generator | None = None,
     material: Tensor | None = None,
+    edge_index: Tensor | None = None,
 ) -> Graph:
     """Graph of a batch of states: edges within R, normalised node and edge features, noise.
 
     ``target`` is the raw acceleration x_{t+1} - 2 x_t + x_{t-1}; with random-walk noise it is
     corrected so that the model learns to undo the noise (Sanchez-Gonzalez et al. 2020).
     ``material`` (S,): each state's class index, for ``noise.velocity_scale``.
+    ``edge_index``: the edges of a graph built before from the same window with noise that
+    leaves the positions as they are (none or Gaussian), instead of a new neighbour search.
     """
     noise = noise if noise is not None and noise.kind != "none" else None
+    if edge_index is not None and noise is not None and noise.moves_positions:
+        raise ValueError(
+            f"noise.kind={noise.kind!r} moves the positions, so the edges of another graph of the "
+            f"window do not hold: build the graph without edge_index"
+        )
 
     def randn_like(x: Tensor) -> Tensor:
         return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
@@ -263,7 +277,8 @@ def build_graph(
     wall = wall_distances(pos, stats.bounds, stats.radius)
     if noise is not None and noise.kind == "gaussian" and noise.wall_std > 0:
         wall = wall + randn_like(wall) * noise.wall_std
-    edge_index = radius_graph(pos, stats.radius, batch=batch, loop=True)
+    if edge_index is None:
+        edge_index = radius_graph(pos, stats.radius, batch=batch, loop=True)
     edge_attr = (edge_attributes(pos, edge_index) - stats.edge_mean) / stats.edge_std
     if noise is not None and noise.kind == "gaussian" and noise.edge_std > 0:
         edge_attr = edge_attr + randn_like(edge_attr) * noise.edge_std

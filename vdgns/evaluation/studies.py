@@ -210,18 +210,51 @@ def state_errors(
     one-step error of every particle (prediction minus target), ``owner`` its state's position
     in the batch, ``index`` the batch's positions in ``states``. P = ``table[video trajectory]``
     (VDGNS) or one-hot; ``noise``: input noise as in training, drawn with ``seed``."""
+    for index, _, err, owner in noisy_state_errors(
+        model, dm, ds, states, videos, table, [noise], seed, max_nodes
+    ):
+        yield index, err, owner
+
+
+def noisy_state_errors(
+    model,
+    dm: VideoStateDataModule,
+    ds: StateDataset,
+    states: np.ndarray,
+    videos: np.ndarray,
+    table: Tensor | None,
+    noises: Sequence[NoiseConfig | None],
+    seed: int = 0,
+    max_nodes: int = MAX_NODES,
+):
+    """:func:`state_errors` under several noises at once: yield ``(index, j, error, owner)`` for
+    every batch and every ``noises[j]``, each noise drawn from its own stream seeded with
+    ``seed`` (the numbers of one :func:`state_errors` call per noise). Each batch is read and
+    collated once; its neighbour search is done once for all the noises that leave the
+    positions as they are."""
     device = _device(model)
-    generator = None
-    if noise is not None and noise.kind != "none":
-        generator = torch.Generator(device=device).manual_seed(seed)
+    live = [n if n is not None and n.kind != "none" else None for n in noises]
+    generators = [
+        None if n is None else torch.Generator(device=device).manual_seed(seed) for n in live
+    ]
     with reuse_buffers():  # one edge buffer for every batch: no fresh (E, H) tensor per batch
         for index, raw in _state_batches(ds, states, videos, max_nodes):
-            batch = dm.make_batch(_to(raw, device), noise, generator, stats=model.stats)
-            encoding = (
-                model.physical_encoding(batch) if table is None else table[batch.video_trajectory]
-            )
-            pred = model.predict_acceleration(batch.graph, encoding)
-            yield index, pred.double() - batch.graph.target.double(), batch.graph.batch
+            raw, edges = _to(raw, device), None
+            for j, (noise, generator) in enumerate(zip(live, generators)):
+                moves = noise is not None and noise.moves_positions
+                batch = dm.make_batch(
+                    raw, noise, generator, stats=model.stats, edge_index=None if moves else edges
+                )
+                if not moves:
+                    edges = batch.graph.edge_index
+                encoding = (
+                    model.physical_encoding(batch)
+                    if table is None
+                    else table[batch.video_trajectory]
+                )
+                pred = model.predict_acceleration(batch.graph, encoding)
+                err = pred.double() - batch.graph.target.double()
+                yield index, j, err, batch.graph.batch
 
 
 def _state_mse(model, dm: VideoStateDataModule, ds: StateDataset, states: np.ndarray, *rest, **kw):
@@ -383,21 +416,27 @@ def noise_robustness(
     ds = dm.dataset(split, state_stride)
     by_level: dict[float, dict[str, float]] = {}
     sums: dict[float, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    states = np.arange(len(ds))
+    videos = ds.draw_videos(states, np.random.default_rng(seed))
+    noises = [dm.noise.scaled(level) if level > 0 else None for level in levels]
+    per_level = np.empty((len(levels), len(states)))
     with evaluating(model):
         table = _video_table(model, ds, encodings)
-        for level in levels:
-            noise = dm.noise.scaled(level) if level > 0 else None
-            states, _, mse = _one_step(model, dm, ds, table, noise, seed, max_nodes)
-            traj = states // len(ds.frames)
-            material = ds.material_index[traj]
-            by_level[level] = {
-                m: row["mean"] for m, row in metrics.one_step_mse_table(mse, material).items()
-            }
-            sums[level] = {
-                m: metrics.group_sums(mse[material == i], traj[material == i])
-                for i, m in enumerate(MATERIALS)
-                if (material == i).any()
-            }
+        for index, j, err, owner in noisy_state_errors(
+            model, dm, ds, states, videos, table, noises, seed, max_nodes
+        ):
+            per_level[j, index] = _per_state_mean(err.pow(2).mean(1), owner, len(index)).cpu()
+    traj = states // len(ds.frames)
+    material = ds.material_index[traj]
+    for level, mse in zip(levels, per_level):
+        by_level[level] = {
+            m: row["mean"] for m, row in metrics.one_step_mse_table(mse, material).items()
+        }
+        sums[level] = {
+            m: metrics.group_sums(mse[material == i], traj[material == i])
+            for i, m in enumerate(MATERIALS)
+            if (material == i).any()
+        }
     increase = metrics.noise_increase(by_level)
     counts = metrics.one_step_mse_table(mse, material)
     ci = {
