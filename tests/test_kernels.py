@@ -4,6 +4,7 @@ fallback)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -299,6 +300,51 @@ def test_compiled_neighbours_equal_brute_force(op, dim: int, dtype: torch.dtype)
     assert torch.equal(search(big, r, None, True), expected)
     with pytest.raises(RuntimeError, match=r"\(N, 1..3\) float"):
         search(torch.zeros(5, 4), r, None, True)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_edge_features_equal_the_torch_path(op, dim: int, dtype: torch.dtype) -> None:
+    """The compiled edge attributes equal ``(edge_attributes - mean) / std`` of the torch path
+    (the distance to a rounding), on a neighbour graph of 3000 particles in 5 graphs and on
+    real states through ``build_graph``; bad input is refused naming the argument."""
+    from vdgns.data.features import edge_attributes
+    from vdgns.data.neighbors import radius_graph
+
+    features = kernels.edge_features()
+    assert features is not None
+    g = torch.Generator().manual_seed(dim)
+    pos = torch.rand(3000, dim, generator=g, dtype=torch.float64).to(dtype)
+    edges = radius_graph(pos, 0.12, torch.randint(0, 5, (3000,), generator=g))
+    mean = torch.rand(dim + 1, generator=g, dtype=torch.float64).to(dtype)
+    std = (0.5 + torch.rand(dim + 1, generator=g, dtype=torch.float64)).to(dtype)
+    got = features(pos, edges, mean, std)
+    want = (edge_attributes(pos, edges) - mean) / std
+    assert got.dtype == dtype and got.shape == (edges.shape[1], dim + 1) and edges.shape[1] > 10000
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+    assert torch.equal(got[:, 1:], (edge_attributes(pos, edges)[:, 1:] - mean[1:]) / std[1:])
+    with pytest.raises(RuntimeError, match="edge_index must be a contiguous"):
+        features(pos, edges.int(), mean, std)
+    with pytest.raises(RuntimeError, match="mean and std"):
+        features(pos, edges, mean[:1], std)
+
+
+def test_build_graph_edge_features_equal_the_torch_path(op, dm) -> None:
+    """``build_graph`` through the compiled edge attributes and through the torch path."""
+    from vdgns.data.dataset import collate
+    from vdgns.data.features import build_graph
+
+    ds = dm.dataset("test")
+    raw = collate([ds[i * 5] for i in range(8)])
+    graphs = {}
+    for name, context in (("kernels", contextlib.nullcontext), ("torch", kernels.disabled)):
+        with context():
+            graphs[name] = build_graph(raw["window"], raw["batch"], dm.stats, raw["target"])
+    assert torch.equal(graphs["kernels"].edge_index, graphs["torch"].edge_index)
+    torch.testing.assert_close(
+        graphs["kernels"].edge_attr, graphs["torch"].edge_attr, rtol=1e-6, atol=1e-6
+    )
 
 
 def test_compiled_w1_curves_equal_the_exact_solvers(op, dm) -> None:

@@ -213,6 +213,25 @@ def edge_attributes(pos: Tensor, edge_index: Tensor) -> Tensor:
     return torch.cat([d.norm(dim=1, keepdim=True), d], dim=1)
 
 
+def edge_features(pos: Tensor, edge_index: Tensor, stats: Stats) -> Tensor:
+    """(E, 3) normalised edge attributes ``(edge_attributes - edge_mean) / edge_std``; on the
+    CPU in one pass of the compiled kernel where it builds (:mod:`vdgns.models.kernels`), the
+    same numbers up to the rounding of ``|d|``."""
+    from vdgns.models import kernels
+
+    mean, std = stats.edge_mean, stats.edge_std
+    if pos.device.type == "cpu" and not pos.requires_grad and pos.shape[1] <= 3:
+        op = kernels.edge_features()
+        if op is not None and pos.dtype in (torch.float32, torch.float64):
+            return op(
+                pos.contiguous(),
+                edge_index.contiguous(),
+                mean.to(pos.dtype).contiguous(),
+                std.to(pos.dtype).contiguous(),
+            )
+    return (edge_attributes(pos, edge_index) - mean) / std
+
+
 def random_walk_noise(
     window: Tensor, std_last_step: Tensor | float, randn_like=torch.randn_like
 ) -> Tensor:
@@ -279,7 +298,7 @@ def build_graph(
         wall = wall + randn_like(wall) * noise.wall_std
     if edge_index is None:
         edge_index = radius_graph(pos, stats.radius, batch=batch, loop=True)
-    edge_attr = (edge_attributes(pos, edge_index) - stats.edge_mean) / stats.edge_std
+    edge_attr = edge_features(pos, edge_index, stats)
     if noise is not None and noise.kind == "gaussian" and noise.edge_std > 0:
         edge_attr = edge_attr + randn_like(edge_attr) * noise.edge_std
     x = torch.cat(

@@ -18,6 +18,9 @@
 //
 // radius_graph: fixed-radius neighbours by a cell list (vdgns.data.neighbors).
 //
+// edge_features: the normalised edge attributes [|d|, d] of every edge, d = x_receiver -
+// x_sender (vdgns.data.features.edge_attributes), in one pass over the edges.
+//
 // w1_curves: the exact Wasserstein-1 distance between two equal-size particle sets at every
 // frame of a rollout (vdgns.evaluation.metrics.wasserstein_curve). Between uniform sets of the
 // same size the optimal transport plan is a permutation, so W1 is the mean cost of a min-cost
@@ -445,6 +448,59 @@ at::Tensor neighbours(const at::Tensor& pos, double r, const std::optional<at::T
   return edges;
 }
 
+// Normalised edge attributes ((|d|, d_0, .., d_{D-1}) - mean) / std, d = x[receiver] -
+// x[sender], per edge in T: the operations of the torch path (vdgns.data.features), which equal
+// these up to the rounding of |d| (no fused multiply-add here either). Threads take edge ranges.
+template <typename T>
+at::Tensor edge_features_impl(const at::Tensor& pos, const at::Tensor& edge_index,
+                              const at::Tensor& mean, const at::Tensor& std) {
+  const int64_t e = edge_index.size(1), d = pos.size(1), w = d + 1;
+  at::Tensor out = at::empty({e, w}, pos.options());
+  const T* x = pos.data_ptr<T>();
+  const int64_t* snd = edge_index.data_ptr<int64_t>();
+  const int64_t* rcv = snd + e;
+  const T* mu = mean.data_ptr<T>();
+  const T* sd = std.data_ptr<T>();
+  T* o = out.data_ptr<T>();
+  at::parallel_for(0, e, 4096, [&](int64_t e0, int64_t e1) {
+    T diff[3];
+    for (int64_t k = e0; k < e1; ++k) {
+      const T* a = x + rcv[k] * d;
+      const T* b = x + snd[k] * d;
+      T sq = 0;
+      for (int64_t c = 0; c < d; ++c) {
+        diff[c] = a[c] - b[c];
+        const T term = diff[c] * diff[c];
+        sq = c == 0 ? term : sq + term;
+      }
+      T* row = o + k * w;
+      row[0] = (std::sqrt(sq) - mu[0]) / sd[0];
+      for (int64_t c = 0; c < d; ++c) row[c + 1] = (diff[c] - mu[c + 1]) / sd[c + 1];
+    }
+  });
+  return out;
+}
+
+at::Tensor edge_features(const at::Tensor& pos, const at::Tensor& edge_index,
+                         const at::Tensor& mean, const at::Tensor& std) {
+  TORCH_CHECK(pos.device().is_cpu() && pos.dim() == 2 && pos.size(1) >= 1 && pos.size(1) <= 3 &&
+                  pos.is_contiguous() &&
+                  (pos.scalar_type() == at::kFloat || pos.scalar_type() == at::kDouble),
+              "vdgns edge_features: pos must be a contiguous float32/float64 (N, D) CPU tensor "
+              "with D <= 3, got ", pos.scalar_type(), " ", pos.sizes());
+  TORCH_CHECK(edge_index.dim() == 2 && edge_index.size(0) == 2 && edge_index.is_contiguous() &&
+                  edge_index.scalar_type() == at::kLong && edge_index.device().is_cpu(),
+              "vdgns edge_features: edge_index must be a contiguous (2, E) long CPU tensor, got ",
+              edge_index.scalar_type(), " ", edge_index.sizes());
+  for (const at::Tensor* t : {&mean, &std})
+    TORCH_CHECK(t->dim() == 1 && t->size(0) == pos.size(1) + 1 && t->is_contiguous() &&
+                    t->scalar_type() == pos.scalar_type() && t->device().is_cpu(),
+                "vdgns edge_features: mean and std must be contiguous (D + 1,) CPU tensors of "
+                "pos's dtype, got ", t->scalar_type(), " ", t->sizes());
+  if (pos.scalar_type() == at::kDouble) return edge_features_impl<double>(pos, edge_index, mean, std);
+  return edge_features_impl<float>(pos, edge_index, mean, std);
+}
+
 #pragma GCC pop_options
 
 at::Tensor radius_graph(const at::Tensor& pos, double r, const std::optional<at::Tensor>& batch,
@@ -634,6 +690,8 @@ TORCH_LIBRARY(vdgns, m) {
         "Tensor? pre_weight, Tensor? pre_bias, Tensor senders, Tensor receivers, Tensor crow, "
         "Tensor(a!)? store) -> Tensor");
   m.impl("edge_block", c10::DispatchKey::CPU, &edge_block);
+  m.def("edge_features(Tensor pos, Tensor edge_index, Tensor mean, Tensor std) -> Tensor");
+  m.impl("edge_features", c10::DispatchKey::CPU, &edge_features);
   m.def("motion_maps(Tensor video, int threshold, int pool) -> Tensor");
   m.impl("motion_maps", c10::DispatchKey::CPU, &motion_maps);
   m.def("w1_curves(Tensor[] truth, Tensor[] pred) -> Tensor[]");

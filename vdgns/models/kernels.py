@@ -11,6 +11,9 @@
 * :func:`radius_graph`: the particle graph's fixed-radius neighbours as a cell list
   (:func:`vdgns.data.neighbors.radius_graph`, method ``"compiled"``): the same edges in the same
   order as the other back ends.
+* :func:`edge_features`: the graph's normalised edge attributes
+  (:func:`vdgns.data.features.edge_features`) in one pass over the edges: the numbers of the
+  torch path up to the rounding of the distance.
 * :func:`w1_curves`: the exact W1 of a rollout at every frame
   (:func:`vdgns.evaluation.metrics.wasserstein_curve`), each frame's assignment started from the
   previous frame's: the same values as the other exact solvers up to float rounding.
@@ -47,6 +50,7 @@ __all__ = [
     "cache_dir",
     "disabled",
     "edge_block",
+    "edge_features",
     "kernel_key",
     "motion_maps",
     "radius_graph",
@@ -180,6 +184,15 @@ def radius_graph() -> Callable | None:
     None; the ``(2, E)`` edges of :func:`vdgns.data.neighbors.radius_graph`, bit for bit."""
     ops = _ops()
     return None if ops is None else ops.radius_graph
+
+
+def edge_features() -> Callable | None:
+    """The compiled edge attributes, or None: ``op(pos, edge_index, mean, std) -> (E, D + 1)``
+    ``([|d|, d] - mean) / std`` with ``d = pos[edge_index[1]] - pos[edge_index[0]]``, for a
+    contiguous float32/float64 ``(N, D)`` CPU ``pos`` with ``D <= 3``, a contiguous ``(2, E)``
+    long ``edge_index`` and ``(D + 1,)`` ``mean`` and ``std`` of ``pos``'s dtype."""
+    ops = _ops()
+    return None if ops is None else ops.edge_features
 
 
 def w1_curves() -> Callable | None:
