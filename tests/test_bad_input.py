@@ -188,6 +188,52 @@ def test_resume_a_run_of_the_other_model(tiny_data, tmp_path, monkeypatch):
         fit.main(["--model", "baseline", *common, "--resume", run_id])
 
 
+def test_a_resumed_run_shows_running_while_it_trains(tiny_data, tmp_path, monkeypatch):
+    """A run stopped by an error (FAILED) and resumed is RUNNING in MLflow while it trains, and
+    FINISHED when it ends."""
+    import lightning as L
+    import mlflow
+
+    from vdgns import fit
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = [
+        "--model",
+        "baseline",
+        "--preset",
+        "tiny",
+        "--data.root",
+        str(tiny_data),
+        "--mlflow.tracking_uri",
+        uri,
+        "--checkpoint_dir",
+        str(tmp_path / "ck"),
+        "--trainer.limit_train_batches",
+        "2",
+        "--trainer.limit_val_batches",
+        "1",
+        "--evaluate",
+        "false",
+        "--trainer.enable_progress_bar",
+        "false",
+    ]
+    run_id = fit.main([*common, "--trainer.max_epochs", "1"])
+    client = mlflow.MlflowClient(uri)
+    client.set_terminated(run_id, "FAILED")
+    seen = []
+    original = L.Trainer.fit
+
+    def fit_and_look(self, *args, **kwargs):
+        seen.append(client.get_run(run_id).info.status)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(L.Trainer, "fit", fit_and_look)
+    assert fit.main([*common, "--trainer.max_epochs", "2", "--resume", run_id]) == run_id
+    assert seen == ["RUNNING"]
+    assert client.get_run(run_id).info.status == "FINISHED"
+
+
 def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
     """A run resumes only as the model it was trained as: another model option (given, or a
     default changed since) stops with the run's value to pass; a checkpoint that lacks an option

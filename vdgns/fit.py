@@ -290,6 +290,8 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 cb._every_n_train_steps = cfg.checkpoint_every_n_steps
     if rank0:
         run_id = logger.run_id
+        if cfg.resume is not None:  # a stopped run shows FAILED or KILLED until it ends again
+            logger.experiment.update_run(run_id, status="RUNNING")
         ckpt_dir = ckpt_root / logger.experiment_id / run_id
         for cb in trainer.checkpoint_callbacks:
             cb.dirpath = str(ckpt_dir)
