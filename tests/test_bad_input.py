@@ -148,31 +148,22 @@ def test_cli_errors(tiny_data, tmp_path):
         assert "Traceback" not in res.stderr
 
 
+def _tiny_fit_args(tiny_data, tmp_path, uri: str) -> list[str]:
+    """``vdgns.fit`` arguments of a run of two tiny training batches, no evaluation."""
+    return [
+        *("--preset", "tiny", "--data.root", str(tiny_data), "--mlflow.tracking_uri", uri),
+        *("--checkpoint_dir", str(tmp_path / "ck"), "--evaluate", "false"),
+        *("--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1"),
+        *("--trainer.enable_progress_bar", "false"),
+    ]
+
+
 def test_resume_a_run_of_the_other_model(tiny_data, tmp_path, monkeypatch):
     from vdgns import fit
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    common = [
-        "--preset",
-        "tiny",
-        "--data.root",
-        str(tiny_data),
-        "--mlflow.tracking_uri",
-        uri,
-        "--checkpoint_dir",
-        str(tmp_path / "ck"),
-        "--trainer.max_epochs",
-        "1",
-        "--trainer.limit_train_batches",
-        "2",
-        "--trainer.limit_val_batches",
-        "1",
-        "--evaluate",
-        "false",
-        "--trainer.enable_progress_bar",
-        "false",
-    ]
+    common = [*_tiny_fit_args(tiny_data, tmp_path, uri), "--trainer.max_epochs", "1"]
     run_id = fit.main(["--model", "baseline", *common])
     with pytest.raises(
         fit.UsageError, match=f"run {run_id} is a baseline run; resume it with --model baseline"
@@ -198,26 +189,7 @@ def test_a_resumed_run_shows_running_while_it_trains(tiny_data, tmp_path, monkey
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    common = [
-        "--model",
-        "baseline",
-        "--preset",
-        "tiny",
-        "--data.root",
-        str(tiny_data),
-        "--mlflow.tracking_uri",
-        uri,
-        "--checkpoint_dir",
-        str(tmp_path / "ck"),
-        "--trainer.limit_train_batches",
-        "2",
-        "--trainer.limit_val_batches",
-        "1",
-        "--evaluate",
-        "false",
-        "--trainer.enable_progress_bar",
-        "false",
-    ]
+    common = ["--model", "baseline", *_tiny_fit_args(tiny_data, tmp_path, uri)]
     run_id = fit.main([*common, "--trainer.max_epochs", "1"])
     client = mlflow.MlflowClient(uri)
     client.set_terminated(run_id, "FAILED")
@@ -245,12 +217,7 @@ def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    common = [
-        *("--preset", "tiny", "--data.root", str(tiny_data), "--mlflow.tracking_uri", uri),
-        *("--checkpoint_dir", str(tmp_path / "ck"), "--evaluate", "false"),
-        *("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2"),
-        *("--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"),
-    ]
+    common = [*_tiny_fit_args(tiny_data, tmp_path, uri), "--trainer.max_epochs", "1"]
     run_id = fit.main(["--model", "vdgns", *common, "--model.material_supervision", "0.5"])
     with pytest.raises(
         fit.UsageError,
