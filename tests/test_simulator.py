@@ -1,6 +1,6 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
 its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``,
-``material_compactness``, ``material_centre``, ``encoding_norm``, models pickled before the newer options, and a
+``material_compactness``, ``material_centre``, ``encoding_noise``, ``encoding_norm``, models pickled before the newer options, and a
 few hundred training steps lowering the loss."""
 
 from __future__ import annotations
@@ -293,6 +293,41 @@ def test_material_centre_pulls_every_video_to_its_materials_running_mean(dm):
     assert torch.equal(model.material_centres, held)
     with pytest.raises(ValueError, match="material_centre"):
         VDGNS(material_centre=-1.0)
+
+
+def test_encoding_noise_reaches_the_gns_in_training_only(dm):
+    """``model.encoding_noise``: in training the GNS reads P plus Gaussian noise of that std
+    (the material term reads P itself); in evaluation, and at 0, the GNS reads P as it is."""
+    L.seed_everything(0)
+    model = VDGNS(encoding_noise=0.3)
+    model.set_stats(dm.stats)
+    batch = dm.make_batch(next(iter(dm.train_dataloader())), dm.noise)
+    model.train()
+    with torch.no_grad():
+        p = model.physical_encoding(batch)
+        target = model.stats.normalise_acc(batch.graph.target)
+        clean = (model.predict_normalized(batch.graph, p) - target).pow(2).mean()
+        ce = torch.nn.functional.cross_entropy(model.material_head(p), batch.video_material)
+        torch.manual_seed(7)
+        noise = torch.randn_like(p)
+        noisy = (model.predict_normalized(batch.graph, p + 0.3 * noise) - target).pow(2).mean()
+        torch.manual_seed(7)
+        loss, _ = model.model_step(batch)
+        assert abs(loss.item() - (noisy + ce).item()) < 1e-5 * loss.item()
+        assert abs(noisy.item() - clean.item()) > 1e-3 * clean.item()  # the noise is felt
+        torch.manual_seed(8)
+        other, _ = model.model_step(batch)
+        assert other.item() != loss.item()  # a new draw every step
+        model.eval()
+        evaluated, _ = model.model_step(batch)
+        assert abs(evaluated.item() - clean.item()) < 1e-5 * clean.item()
+        model.train()
+        model.hparams.encoding_noise = 0.0
+        quiet, _ = model.model_step(batch)
+        assert abs(quiet.item() - (clean + ce).item()) < 1e-5 * quiet.item()
+    assert "encoding_noise" not in {k for k in VDGNS().state_dict()}
+    with pytest.raises(ValueError, match="encoding_noise"):
+        VDGNS(encoding_noise=-0.1)
 
 
 def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):

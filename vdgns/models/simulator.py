@@ -244,7 +244,7 @@ class Simulator(L.LightningModule):
         """Loss and per-state one-step MSE (raw units) of a batch."""
         encoding = self.physical_encoding(batch)
         stats = self.stats
-        pred = self.predict_normalized(batch.graph, encoding)
+        pred = self.predict_normalized(batch.graph, self.gns_encoding(encoding))
         target = batch.graph.target
         if self.hparams.loss == "normalized":
             sq = (pred - stats.normalise_acc(target)).pow(2)
@@ -259,6 +259,10 @@ class Simulator(L.LightningModule):
         )
         counts = torch.bincount(batch.graph.batch, minlength=batch.num_states).clamp(min=1)
         return loss, per_state / counts
+
+    def gns_encoding(self, encoding: Tensor) -> Tensor:
+        """The P the GNS reads in ``model_step``: ``encoding`` itself here."""
+        return encoding
 
     def state_weight(self, batch) -> Tensor:
         """(S,) loss weight of every state of the batch (``material_balance``)."""
@@ -406,6 +410,12 @@ class VDGNS(Simulator):
             Unlike ``material_compactness``, every video counts, however many videos of its
             material the batch holds, and the spread is measured in the units the GNS answers,
             so it cannot be met by moving the materials apart. 0: no such term.
+        encoding_noise: standard deviation of Gaussian noise added to every component of P
+            where the GNS reads it in training (P's range is the encoder's tanh, [-1, 1]); the
+            material terms and every evaluation read P without it. The GNS then learns an
+            answer that holds within about that distance of a training video's P, which is
+            where the P of a video it never saw falls; the encoder cannot outgrow the noise,
+            P being bounded. 0: none, the paper.
     """
 
     model_name = "vdgns"
@@ -427,10 +437,16 @@ class VDGNS(Simulator):
         material_supervision: float = 1.0,
         material_compactness: float = 0.0,
         material_centre: float = 0.0,
+        encoding_noise: float = 0.0,
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
         )
+        if encoding_noise < 0:
+            raise ValueError(
+                f"model.encoding_noise={encoding_noise}: choose a standard deviation >= 0 "
+                f"(0: the GNS reads P as it is)"
+            )
         if material_supervision < 0:
             raise ValueError(
                 f"model.material_supervision={material_supervision}: choose a weight >= 0 "
@@ -485,6 +501,13 @@ class VDGNS(Simulator):
                 p, norm.running_mean, norm.running_var, training=False, eps=norm.eps
             )
         return p
+
+    def gns_encoding(self, encoding: Tensor) -> Tensor:
+        """P with ``encoding_noise`` in training, as it is otherwise."""
+        sigma = self.option("encoding_noise")
+        if not (self.training and sigma):
+            return encoding
+        return encoding + sigma * torch.randn_like(encoding)
 
     def physical_encoding(self, batch) -> Tensor:
         held = self._round_encodings
@@ -573,6 +596,7 @@ OPTIONS_BEFORE = {
     "material_supervision": 0.0,
     "material_compactness": 0.0,
     "material_centre": 0.0,
+    "encoding_noise": 0.0,
 }
 
 
