@@ -413,9 +413,9 @@ class VDGNS(Simulator):
         encoding_noise: standard deviation of Gaussian noise added to every component of P
             where the GNS reads it in training (P's range is the encoder's tanh, [-1, 1]); the
             material terms and every evaluation read P without it. The GNS then learns an
-            answer that holds within about that distance of a training video's P, which is
-            where the P of a video it never saw falls; the encoder cannot outgrow the noise,
-            P being bounded. 0: none, the paper.
+            answer that holds within about that distance of a training video's P, meant for
+            the P of videos it never saw, which fall off the training videos'; the encoder
+            cannot outgrow the noise, P being bounded. 0: none, the paper.
     """
 
     model_name = "vdgns"
