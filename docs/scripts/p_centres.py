@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"run {run_id} is not a VDGNS run: it has no P of a video")
         dm = datamodule_from_run(trained.config, None, verify=False)
         for split in args.splits:
-            ds = dm.dataset(split, len(dm.dataset(split).frames))  # one state per trajectory
+            ds = dm.dataset(split)  # P is per trajectory: the states do not matter here
             with torch.no_grad():
                 table = studies._video_table(model, ds).cpu().double()
             centres = []
