@@ -175,7 +175,7 @@ def test_rollout_in_runs_equals_the_reference_layers(baseline, dm):
     graph = build_graph(window, batch, baseline.stats)
     plan = edge_plan(graph.edge_index, len(batch), torch.float32)
     assert len(plan.runs(factored.RUN_EDGES)) >= 4
-    encoding = baseline.one_hot(torch.from_numpy(dm.dataset("test").material_index))
+    encoding = baseline.material_code(torch.from_numpy(dm.dataset("test").material_index))
     model = copy.deepcopy(baseline)
     paths = {}
     for name, fast, in_runs, kernel in [
@@ -255,7 +255,7 @@ class Damped(ConstantAcceleration):
     def predict_acceleration(self, graph, encoding):
         return -graph.velocity
 
-    def one_hot(self, material):
+    def material_code(self, material):
         return torch.nn.functional.one_hot(material, 4).float()
 
 

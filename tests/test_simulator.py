@@ -1,7 +1,8 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
 its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``,
-``material_compactness``, ``material_centre``, ``encoding_noise``, ``encoding_norm``, models pickled before the newer options, and a
-few hundred training steps lowering the loss."""
+``material_compactness``, ``material_centre``, ``encoding_noise``, ``encoding_norm``, the
+baseline's ``material_codes``, models pickled before the newer options, and a few hundred training
+steps lowering the loss."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 from tests.conftest import bare_trainer, batches, trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
+from vdgns.data.schema import MATERIALS
 from vdgns.models.simulator import (
     CENTRE_DECAY,
     TABLE2,
@@ -22,6 +24,7 @@ from vdgns.models.simulator import (
     update_centres,
     within_share,
 )
+from vdgns.tracking import _load_checkpoint
 
 
 def test_gradients_reach_the_video_encoder(dm):
@@ -381,6 +384,43 @@ def test_a_model_pickled_before_the_newer_options_still_runs(dm):
         with torch.no_grad():
             loss, mse = old.model_step(batch)
         assert torch.isfinite(loss) and mse.shape == (batch.num_states,)
+    baseline = Baseline()
+    del baseline._buffers["codes"], baseline.hparams["material_codes"]
+    old = pickle.loads(pickle.dumps(baseline))
+    assert torch.equal(old.material_code(torch.arange(4)), torch.eye(4))
+
+
+def test_material_codes_replace_the_one_hot_rows_given(dm, tmp_path):
+    """``material_codes`` gives the baseline a fixed P for a material: the GNS reads that code for
+    every state of it, the other materials keep their one-hot, and a code of the wrong size or
+    an unknown material is refused by name."""
+    sand = [-0.93, 0.02, 0.10, -0.92]
+    model = Baseline(material_codes={"sand": sand})
+    model.set_stats(dm.stats)
+    codes = model.material_code(torch.arange(4))
+    expected = torch.eye(4)
+    expected[MATERIALS.index("sand")] = torch.tensor(sand)
+    assert torch.equal(codes, expected)
+    batch = dm.make_batch(next(iter(dm.val_dataloader())), stats=model.stats)
+    p = model.physical_encoding(batch)
+    assert torch.equal(p, expected[batch.material])
+    assert (batch.material == MATERIALS.index("sand")).any()
+    assert "codes" not in model.state_dict()  # a hyper-parameter: checkpoints keep their keys
+    path = tmp_path / "codes.ckpt"
+    torch.save(
+        {
+            "state_dict": model.state_dict(),
+            "hyper_parameters": dict(model.hparams),
+            "pytorch-lightning_version": L.__version__,
+        },
+        path,
+    )
+    again = _load_checkpoint(path, "baseline", "r", path.name, "cpu")  # as evaluate loads it
+    assert torch.equal(again.material_code(torch.arange(4)), expected)
+    with pytest.raises(ValueError, match="model.material_codes.sand: 3 values"):
+        Baseline(material_codes={"sand": [0.0, 0.0, 0.0]})
+    with pytest.raises(ValueError, match="unknown material 'clay'"):
+        Baseline(material_codes={"clay": sand})
 
 
 @pytest.mark.slow

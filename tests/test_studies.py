@@ -93,7 +93,7 @@ def _reference_mse(model, dm, ds, states, videos, table, noise, seed, max_nodes)
             enc = (
                 table[batch.video_trajectory]
                 if table is not None
-                else model.one_hot(batch.material)
+                else model.material_code(batch.material)
             )
             err = (model.predict_acceleration(batch.graph, enc) - batch.graph.target).double()
             per_node = err.pow(2).mean(1)
@@ -238,7 +238,7 @@ def test_rollouts(name, models, dm):
                 video = torch.from_numpy(ds.read_video(int(res.video_trajectory[r])))[None]
                 enc = model.encode_video(video)
             else:
-                enc = model.one_hot(torch.tensor([int(res.material[r])]))
+                enc = model.material_code(torch.tensor([int(res.material[r])]))
             acc = model.predict_acceleration(graph, enc)
         first, _ = semi_implicit_euler(graph.position, graph.velocity, acc)
         np.testing.assert_allclose(a["pred"][0], first.numpy(), atol=1e-6)

@@ -166,7 +166,7 @@ def resting_pile(
             videos = [int(rng.choice(_others_of_class(ds.material_index, k))) for k in trajs]
             encoding = _encode(model, read_videos(ds, videos, None))
         else:
-            encoding = model.one_hot(index)
+            encoding = model.material_code(index)
         found = probe(model, window.to(device), batch.to(device), encoding)
         for key, walls in (("no_walls", False), ("walls", True)):
             pred, _ = rollout(

@@ -438,7 +438,7 @@ def encode(trained: TrainedRun, video: np.ndarray | None, material: str | None) 
     with torch.no_grad():
         if not trained.model.takes_video:
             index = torch.tensor([MATERIALS.index(material)], device=model.device)
-            return model.one_hot(index)[0].cpu().numpy()
+            return model.material_code(index)[0].cpu().numpy()
         frames = torch.from_numpy(video)[None].to(model.device)
         return model.encode_video(frames)[0].cpu().numpy()
 

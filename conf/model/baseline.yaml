@@ -13,3 +13,4 @@ model:
   phase_balance: false        # true (with material_balance): one weight per material within and after the first second
   lr: 1.0e-4
   lr_decay: 0.95
+  material_codes: null        # {material: [4 values]}: a fixed P in place of its one-hot row (a control for VDGNS's P)

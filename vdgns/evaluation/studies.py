@@ -564,7 +564,7 @@ def rollouts(
         if model.takes_video:
             encoding = _encode(model, read_videos(ds, videos, None))
         else:
-            encoding = model.one_hot(material.to(device))
+            encoding = model.material_code(material.to(device))
         pred, diverged = rollout(
             model, window.to(device), batch.to(device), encoding, steps, escape=escape, walls=walls
         )

@@ -557,7 +557,14 @@ class VDGNS(Simulator):
 
 
 class Baseline(Simulator):
-    """The paper's baseline: the same GNS with P = one-hot material class (4 values)."""
+    """The paper's baseline: the same GNS with P = one-hot material class (4 values).
+
+    Args (besides :class:`Simulator`'s):
+        material_codes: a fixed P for some materials in place of their one-hot row, e.g.
+            ``{sand: [-0.93, 0.02, 0.10, -0.92]}`` (4 values each; the others keep theirs). A
+            control for VDGNS: a GNS given, for every state of a material, one code where a
+            VDGNS run put that material's P, with none of the videos' spread around it.
+    """
 
     model_name = "baseline"
     takes_video = False
@@ -571,17 +578,36 @@ class Baseline(Simulator):
         lr_decay: float = 0.95,
         material_balance: float = 0.0,
         phase_balance: bool = False,
+        material_codes: dict[str, list[float]] | None = None,
     ) -> None:
         super().__init__(
             gns, len(MATERIALS), history, loss, lr, lr_decay, material_balance, phase_balance
         )
         self.save_hyperparameters(logger=False)
+        codes = torch.eye(len(MATERIALS))
+        for name, code in (material_codes or {}).items():
+            if name not in MATERIALS:
+                raise ValueError(
+                    f"model.material_codes: unknown material {name!r}; choose among {MATERIALS}"
+                )
+            if len(code) != len(MATERIALS):
+                raise ValueError(
+                    f"model.material_codes.{name}: {len(code)} values; give {len(MATERIALS)}, "
+                    f"the size of the one-hot it replaces"
+                )
+            codes[MATERIALS.index(name)] = torch.tensor(code, dtype=torch.float32)
+        # not persistent: the codes are hyper-parameters, so checkpoints keep their keys
+        self.register_buffer("codes", codes, persistent=False)
 
-    def one_hot(self, material: Tensor) -> Tensor:
-        return F.one_hot(material, len(MATERIALS)).to(self.dtype)
+    def material_code(self, material: Tensor) -> Tensor:
+        """P of each material index: its one-hot row, or its ``material_codes`` entry."""
+        codes = self._buffers.get("codes")  # None in a baseline pickled before material_codes
+        if codes is None:
+            return F.one_hot(material, len(MATERIALS)).to(self.dtype)
+        return codes.to(self.dtype)[material]
 
     def physical_encoding(self, batch) -> Tensor:
-        return self.one_hot(batch.material)
+        return self.material_code(batch.material)
 
 
 MODELS: dict[str, type[Simulator]] = {"vdgns": VDGNS, "baseline": Baseline}
@@ -597,6 +623,7 @@ OPTIONS_BEFORE = {
     "material_compactness": 0.0,
     "material_centre": 0.0,
     "encoding_noise": 0.0,
+    "material_codes": None,
 }
 
 
