@@ -206,6 +206,50 @@ def test_a_resumed_run_shows_running_while_it_trains(tiny_data, tmp_path, monkey
     assert client.get_run(run_id).info.status == "FINISHED"
 
 
+def test_a_forked_run_continues_in_a_new_run_and_leaves_its_source(
+    tiny_data, tmp_path, monkeypatch
+):
+    """``--fork RUN`` trains on from the run's last checkpoint (its step count, weights and
+    optimiser) in a new MLflow run tagged ``forked_from``; the source run's metrics, model,
+    artifacts and checkpoints stay as they were. With ``--resume`` too it stops."""
+    import hashlib
+
+    import mlflow
+
+    from vdgns import fit
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = [
+        *("--model", "baseline", *_tiny_fit_args(tiny_data, tmp_path, uri)),
+        *("--trainer.log_every_n_steps", "1"),
+    ]
+    source = fit.main([*common, "--trainer.max_epochs", "1"])
+    client = mlflow.MlflowClient(uri)
+
+    def state(run_id):
+        steps = [m.step for m in client.get_metric_history(run_id, "train/loss")]
+        files = sorted((tmp_path / "ck").glob(f"*/{run_id}/*.ckpt"))
+        digests = {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+        artifacts = sorted(a.path for a in client.list_artifacts(run_id))
+        return steps, digests, artifacts
+
+    before = state(source)
+    assert before[1] and before[0]
+    with pytest.raises(fit.UsageError, match="--resume and --fork both given"):
+        fit.main([*common, "--trainer.max_epochs", "2", "--resume", source, "--fork", source])
+    fork = fit.main([*common, "--trainer.max_epochs", "2", "--fork", source])
+    assert fork != source
+    assert state(source) == before
+    run = client.get_run(fork)
+    assert run.data.tags["forked_from"] == source and run.info.status == "FINISHED"
+    steps, digests, artifacts = state(fork)
+    assert steps and min(steps) > max(before[0])  # the step count goes on from the source's
+    assert "last.ckpt" in digests and "config.yaml" in artifacts
+    with pytest.raises(fit.UsageError, match=f"run {source} is a baseline run; fork it with"):
+        fit.main([*common[2:], "--model", "vdgns", "--fork", source])
+
+
 def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
     """A run resumes only as the model it was trained as: another model option (given, or a
     default changed since) stops with the run's value to pass; a checkpoint that lacks an option

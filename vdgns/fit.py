@@ -67,6 +67,14 @@ def build_cli(model: str, preset: str, args: list[str]):
                 "(the latest run of this model in the experiment) or an MLflow run id",
             )
             parser.add_argument(
+                "--fork",
+                type=str | None,
+                default=None,
+                help="continue a run's training from its last checkpoint in a new MLflow run "
+                "(e.g. to more steps), leaving that run, its model and its evaluation as they "
+                "are: an MLflow run id",
+            )
+            parser.add_argument(
                 "--checkpoint_dir",
                 type=str,
                 default="checkpoints",
@@ -224,37 +232,46 @@ def run(cli, model_name: str, preset: str) -> str | None:
 
     run_id = ckpt_path = None
     ckpt_root = Path(cfg.checkpoint_dir)
-    if cfg.resume:
+    if cfg.resume and cfg.fork:
+        raise UsageError(
+            "--resume and --fork both given: --resume continues a run in place, --fork in a new "
+            "run; pass one"
+        )
+    source = cfg.resume or cfg.fork
+    if source:
+        what = "--resume" if cfg.resume else "--fork"
         previous = (
             tracking.latest_run(uri, cfg.mlflow.experiment, model_name)
-            if cfg.resume == "last"
-            else tracking.get_run(uri, cfg.resume)
+            if source == "last"
+            else tracking.get_run(uri, source)
         )
         if previous is None:
             raise tracking.TrackingError(
-                f"--resume last: no {model_name} run in experiment {cfg.mlflow.experiment!r} of {uri}; "
-                f"start one without --resume"
+                f"{what} last: no {model_name} run in experiment {cfg.mlflow.experiment!r} of {uri}; "
+                f"start one without {what}"
             )
         if previous.data.tags.get("model", model_name) != model_name:
             raise UsageError(
                 f"run {previous.info.run_id} is a {previous.data.tags.get('model')} run; "
-                f"resume it with --model {previous.data.tags.get('model')}"
+                f"{what[2:]} it with --model {previous.data.tags.get('model')}"
             )
-        run_id = previous.info.run_id
+        source = previous.info.run_id
         trained_on = previous.data.tags.get("dataset_hash")
         if trained_on and trained_on != dm.dataset_hash:
             raise UsageError(
-                f"run {run_id} trained on data set {trained_on}, but {dm.root} is "
-                f"{dm.dataset_hash}: resume it on the data it started with (--data.root), or "
-                f"start a new run without --resume"
+                f"run {source} trained on data set {trained_on}, but {dm.root} is "
+                f"{dm.dataset_hash}: {what[2:]} it on the data it started with (--data.root), or "
+                f"start a new run without {what}"
             )
-        ckpt_path = ckpt_root / previous.info.experiment_id / run_id / "last.ckpt"
+        ckpt_path = ckpt_root / previous.info.experiment_id / source / "last.ckpt"
         if not ckpt_path.exists():
             raise UsageError(
-                f"run {run_id} has no checkpoint {ckpt_path} to resume from (was it made "
+                f"run {source} has no checkpoint {ckpt_path} to {what[2:]} from (was it made "
                 f"with another --checkpoint_dir?)"
             )
-        _check_same_model(run_id, ckpt_path, model_name, model, cfg.ema_decay)
+        _check_same_model(source, ckpt_path, model_name, model, cfg.ema_decay)
+        if cfg.resume:
+            run_id = source
 
     meta = dm.metadata
     seed = cfg.seed_everything
@@ -266,6 +283,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
         "dataset_verified": str(dm.verification.verified).lower(),
         "seed": str(seed),
         "code_version": code_version(),
+        **({"forked_from": source} if cfg.fork else {}),
         **cfg.mlflow.tags,
     }
     run_name = cfg.mlflow.run_name or f"{model_name}-{tags['preset']}-s{seed}"
