@@ -162,10 +162,10 @@ def _seed_of(seed) -> int:
 def _check_same_model(
     run_id: str, ckpt_path: Path, model_name: str, model, ema_decay: float | None = None
 ) -> None:
-    """Stop before resuming a run with model options other than those it was trained with
-    (a default changed since, or an option given differently): its checkpoint would not load,
-    or would go on as another model. The same for ``--ema_decay``: a run averaged from its
-    start, or not at all."""
+    """Stop before resuming (or forking) a run with model options other than those it was
+    trained with (a default changed since, or an option given differently): its checkpoint
+    would not load, or would go on as another model. The same for ``--ema_decay``: a run
+    averaged from its start, or not at all."""
     import torch
 
     from vdgns.models.simulator import checkpoint_hparams
@@ -183,7 +183,7 @@ def _check_same_model(
                 if averaged
                 else "without --ema_decay: leave it out"
             )
-            + " to resume it"
+            + " to resume or fork it"
         )
     trained = checkpoint_hparams(model_name, saved.get("hyper_parameters") or {})
     differ = [
@@ -195,7 +195,7 @@ def _check_same_model(
         given = ", ".join(f"--model.{k} {now!r} (the run's: {then!r})" for k, then, now in differ)
         raise UsageError(
             f"run {run_id} was trained with other model options than this command gives: {given}; "
-            f"pass the run's values to resume it (its config.yaml has them all)"
+            f"pass the run's values to resume or fork it (its config.yaml has them all)"
         )
 
 
