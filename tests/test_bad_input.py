@@ -250,6 +250,37 @@ def test_a_forked_run_continues_in_a_new_run_and_leaves_its_source(
         fit.main([*common[2:], "--model", "vdgns", "--fork", source])
 
 
+def test_a_fork_may_hold_the_video_encoder(tiny_data, tmp_path, monkeypatch):
+    """``--model.encoder_steps`` schedules training, so a fork may set it where its source had
+    none: from that step on the video encoder (and the material head) keep their weights while
+    the GNS trains on. A resumed run keeps its options: there it stops."""
+    import torch
+
+    from vdgns import fit
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = ["--model", "vdgns", *_tiny_fit_args(tiny_data, tmp_path, uri)]
+    source = fit.main([*common, "--trainer.max_epochs", "1"])
+    (src_ckpt,) = (tmp_path / "ck").glob(f"*/{source}/last.ckpt")
+    before = torch.load(src_ckpt, map_location="cpu", weights_only=False)
+    held = ["--model.encoder_steps", str(before["global_step"])]
+    with pytest.raises(fit.UsageError, match=r"--model.encoder_steps \d+ \(the run's: None\)"):
+        fit.main([*common, *held, "--trainer.max_epochs", "2", "--resume", source])
+    fork = fit.main([*common, *held, "--trainer.max_epochs", "2", "--fork", source])
+    (fork_ckpt,) = (tmp_path / "ck").glob(f"*/{fork}/last.ckpt")
+    after = torch.load(fork_ckpt, map_location="cpu", weights_only=False)
+    assert after["global_step"] > before["global_step"]
+    old, new = before["state_dict"], after["state_dict"]
+    frozen = [k for k in old if k.startswith(("video_encoder.", "material_head."))]
+    trained = [k for k in old if k.startswith("gns.")]
+    assert frozen and trained
+    assert all(torch.equal(old[k], new[k]) for k in frozen)
+    assert any(not torch.equal(old[k], new[k]) for k in trained)
+    with pytest.raises(ValueError, match="model.encoder_steps=-1"):
+        fit.main([*common, "--model.encoder_steps", "-1", "--trainer.max_epochs", "1"])
+
+
 def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
     """A run resumes only as the model it was trained as: another model option (given, or a
     default changed since) stops with the run's value to pass; a checkpoint that lacks an option

@@ -160,15 +160,21 @@ def _seed_of(seed) -> int:
 
 
 def _check_same_model(
-    run_id: str, ckpt_path: Path, model_name: str, model, ema_decay: float | None = None
+    run_id: str,
+    ckpt_path: Path,
+    model_name: str,
+    model,
+    ema_decay: float | None = None,
+    fork: bool = False,
 ) -> None:
     """Stop before resuming (or forking) a run with model options other than those it was
     trained with (a default changed since, or an option given differently): its checkpoint
-    would not load, or would go on as another model. The same for ``--ema_decay``: a run
-    averaged from its start, or not at all."""
+    would not load, or would go on as another model. A fork may change the options that only
+    schedule training (``SCHEDULE_OPTIONS``); a resumed run keeps the options its MLflow params
+    record. The same for ``--ema_decay``: a run averaged from its start, or not at all."""
     import torch
 
-    from vdgns.models.simulator import checkpoint_hparams
+    from vdgns.models.simulator import SCHEDULE_OPTIONS, checkpoint_hparams
 
     def plain(value):
         return asdict(value) if is_dataclass(value) else value
@@ -189,7 +195,7 @@ def _check_same_model(
     differ = [
         (k, plain(trained[k]), plain(v))
         for k, v in model.hparams.items()
-        if k in trained and plain(trained[k]) != plain(v)
+        if k in trained and plain(trained[k]) != plain(v) and not (fork and k in SCHEDULE_OPTIONS)
     ]
     if differ:
         given = ", ".join(f"--model.{k} {now!r} (the run's: {then!r})" for k, then, now in differ)
@@ -269,7 +275,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
                 f"run {source} has no checkpoint {ckpt_path} to {what[2:]} from (was it made "
                 f"with another --checkpoint_dir?)"
             )
-        _check_same_model(source, ckpt_path, model_name, model, cfg.ema_decay)
+        _check_same_model(source, ckpt_path, model_name, model, cfg.ema_decay, fork=bool(cfg.fork))
         if cfg.resume:
             run_id = source
 

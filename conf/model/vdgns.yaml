@@ -27,5 +27,6 @@ model:
   material_compactness: 0.0   # weight of P's within-material share of variance over the batch's videos; 0: none
   material_centre: 0.0        # weight of each video's distance to a running mean P of its material, as the GNS reads P; 0: none
   encoding_noise: 0.0         # std of Gaussian noise on P where the GNS reads it in training (P in [-1, 1]); 0: none
+  encoder_steps: null         # optimiser steps the video encoder trains for, then held fixed (a --fork may set it); null: throughout
   lr: 1.0e-4
   lr_decay: 0.95

@@ -416,6 +416,11 @@ class VDGNS(Simulator):
             answer that holds within about that distance of a training video's P, meant for
             the P of videos it never saw, which fall off the training videos'; the encoder
             cannot outgrow the noise, P being bounded. 0: none, the paper.
+        encoder_steps: train the video encoder for this many optimiser steps, then hold it:
+            from that step on P is computed without gradients, the material terms are left
+            out (nothing they could move is trained), and the GNS alone trains on. The P of
+            unseen videos then stops drifting while the GNS goes on learning. A training
+            schedule, not a model: a ``--fork`` may set it. ``None``: trained throughout.
     """
 
     model_name = "vdgns"
@@ -438,6 +443,7 @@ class VDGNS(Simulator):
         material_compactness: float = 0.0,
         material_centre: float = 0.0,
         encoding_noise: float = 0.0,
+        encoder_steps: int | None = None,
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
@@ -460,6 +466,11 @@ class VDGNS(Simulator):
         if material_centre < 0:
             raise ValueError(
                 f"model.material_centre={material_centre}: choose a weight >= 0 (0: no centre loss)"
+            )
+        if encoder_steps is not None and encoder_steps < 0:
+            raise ValueError(
+                f"model.encoder_steps={encoder_steps}: choose a number of steps >= 0 "
+                f"(null: the encoder trains throughout)"
             )
         ve = (
             video_encoder
@@ -509,7 +520,16 @@ class VDGNS(Simulator):
             return encoding
         return encoding + sigma * torch.randn_like(encoding)
 
+    @property
+    def encoder_held(self) -> bool:
+        """In training, whether ``encoder_steps`` steps have been taken."""
+        steps = self.option("encoder_steps")
+        return self.training and steps is not None and self.global_step >= steps
+
     def physical_encoding(self, batch) -> Tensor:
+        if self.encoder_held:
+            with torch.no_grad():
+                return self.encode_video(batch.video)
         held = self._round_encodings
         if held is None or self.training or torch.is_grad_enabled():
             return self.encode_video(batch.video)
@@ -527,8 +547,9 @@ class VDGNS(Simulator):
         ``material_compactness`` x P's within-material share of variance over the batch
         (``train/material_within_share``) and ``material_centre`` x the centre loss
         (``train/material_centre_distance``), whose running centres then move toward the batch;
-        ``val/loss`` and the checkpoint choice stay the GNS loss alone."""
-        if not self.training:
+        ``val/loss`` and the checkpoint choice stay the GNS loss alone; none once the encoder is
+        held (``encoder_steps``)."""
+        if not self.training or self.encoder_held:
             return 0.0
         loss = 0.0
         weight = self.option("material_supervision")
@@ -624,7 +645,12 @@ OPTIONS_BEFORE = {
     "material_centre": 0.0,
     "encoding_noise": 0.0,
     "material_codes": None,
+    "encoder_steps": None,
 }
+
+#: Options that schedule training without changing what the model is: a ``--fork`` may give
+#: them other values than its source run's.
+SCHEDULE_OPTIONS = frozenset({"encoder_steps"})
 
 
 def checkpoint_hparams(kind: str, hparams: dict) -> dict:
