@@ -249,3 +249,27 @@ def test_ddp_two_cpu_processes(tiny_data, tmp_path):
         a.path for a in client.list_artifacts(run.info.run_id)
     }
     assert out.stdout.count("MLflow run") == 1
+
+
+@pytest.mark.slow
+def test_ddp_with_the_video_encoder_held_part_way(tiny_data, tmp_path):
+    """From ``model.encoder_steps`` on the encoder gets no gradients; DDP runs on all the same
+    (it is told to look for parameters without gradients), with the command unchanged."""
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    cmd = fit_cmd(tiny_data, tmp_path, uri, "--model.encoder_steps", "2")
+    cmd[cmd.index("--model") + 1] = "vdgns"
+    cmd += [
+        *("--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu"),
+        *("--trainer.max_epochs", "1", "--trainer.limit_train_batches", "4"),
+        *("--trainer.limit_val_batches", "2", "--trainer.log_every_n_steps", "1"),
+    ]
+    run_fit(cmd, tmp_path, timeout=400)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("vdgns").experiment_id])
+    assert run.info.status == "FINISHED"
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "train/loss")] == [
+        0,
+        1,
+        2,
+        3,
+    ]

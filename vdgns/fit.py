@@ -205,6 +205,16 @@ def _check_same_model(
         )
 
 
+def _let_ddp_skip_held_parameters(trainer, model) -> None:
+    """A VDGNS with ``model.encoder_steps`` stops giving its video encoder gradients part-way;
+    DDP then needs to look for parameters without gradients each step, or it stops at the
+    first held step. Switched on here, so the same command runs on one process or several."""
+    from lightning.pytorch.strategies import DDPStrategy
+
+    if isinstance(trainer.strategy, DDPStrategy) and model.hparams.get("encoder_steps") is not None:
+        trainer.strategy._ddp_kwargs["find_unused_parameters"] = True
+
+
 def main(argv: list[str] | None = None) -> str | None:
     """Train; returns the MLflow run id (None on ranks other than 0)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -304,6 +314,7 @@ def run(cli, model_name: str, preset: str) -> str | None:
     )
     trainer.loggers = [logger, *trainer.loggers]
     trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+    _let_ddp_skip_held_parameters(trainer, model)
     if cfg.ema_decay is not None:  # after the checkpoint writers (vdgns.models.averaging)
         from vdgns.models.averaging import WeightEMA
 
