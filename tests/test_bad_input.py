@@ -281,6 +281,41 @@ def test_a_fork_may_hold_the_video_encoder(tiny_data, tmp_path, monkeypatch):
         fit.main([*common, "--model.encoder_steps", "-1", "--trainer.max_epochs", "1"])
 
 
+def test_a_held_encoder_keeps_the_weight_average(tiny_data, tmp_path, monkeypatch):
+    """With ``--ema_decay``, ``model.encoder_hold: average`` (the default) holds the encoder at
+    its weight average at the hold step: the weights validation saw, which the average then
+    keeps. ``trained`` holds the weights training had reached. Another value stops."""
+    import torch
+
+    from vdgns import fit
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    common = ["--model", "vdgns", *_tiny_fit_args(tiny_data, tmp_path, uri), "--ema_decay", "0.5"]
+    source = fit.main([*common, "--trainer.max_epochs", "1"])
+    (src_ckpt,) = (tmp_path / "ck").glob(f"*/{source}/last.ckpt")
+    before = torch.load(src_ckpt, map_location="cpu", weights_only=False)
+    average, trained = before["state_dict"], before["current_model_state"]
+    frozen = [k for k in average if k.startswith(("video_encoder.", "material_head."))]
+    assert frozen and any(not torch.equal(average[k], trained[k]) for k in frozen)
+    held = ["--model.encoder_steps", str(before["global_step"]), "--trainer.max_epochs", "2"]
+
+    def fork(*extra: str) -> dict:
+        run = fit.main([*common, *held, *extra, "--fork", source])
+        (ckpt,) = (tmp_path / "ck").glob(f"*/{run}/last.ckpt")
+        after = torch.load(ckpt, map_location="cpu", weights_only=False)
+        assert after["global_step"] > before["global_step"]
+        return after
+
+    after = fork()
+    for state in (after["state_dict"], after["current_model_state"]):
+        assert all(torch.equal(average[k], state[k]) for k in frozen)
+    after = fork("--model.encoder_hold", "trained")
+    assert all(torch.equal(trained[k], after["current_model_state"][k]) for k in frozen)
+    with pytest.raises(ValueError, match="model.encoder_hold='latest'"):
+        fit.main([*common, "--model.encoder_hold", "latest", "--trainer.max_epochs", "1"])
+
+
 def test_resume_with_other_model_options(tiny_data, tmp_path, monkeypatch):
     """A run resumes only as the model it was trained as: another model option (given, or a
     default changed since) stops with the run's value to pass; a checkpoint that lacks an option

@@ -28,5 +28,6 @@ model:
   material_centre: 0.0        # weight of each video's distance to a running mean P of its material, as the GNS reads P; 0: none
   encoding_noise: 0.0         # std of Gaussian noise on P where the GNS reads it in training (P in [-1, 1]); 0: none
   encoder_steps: null         # optimiser steps the video encoder trains for, then held fixed (a --fork may set it); null: throughout
+  encoder_hold: average       # held at: average, the --ema_decay average at that step (as validated); trained, the trained weights
   lr: 1.0e-4
   lr_decay: 0.95

@@ -33,6 +33,11 @@ class WeightEMA(EMAWeightAveraging):
     Lightning's callback also restores the current weights when a checkpoint is loaded for
     ``trainer.test`` after fit, which would test the un-averaged weights; here a checkpoint
     loaded outside fit keeps its averaged ``state_dict``.
+
+    A module may ask for some of its parts to be set to their average before a training step
+    (``parts_held_at_average()``, e.g. a VDGNS whose video encoder is held from that step on):
+    their parameters are then copied from the average, which a part that no longer trains
+    keeps.
     """
 
     def __init__(self, decay: float = 0.999):
@@ -40,6 +45,15 @@ class WeightEMA(EMAWeightAveraging):
             raise UsageError(f"--ema_decay {decay} must lie in (0, 1), e.g. 0.999")
         super().__init__(decay=decay, use_buffers=False)
         self.decay = decay
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx: int) -> None:
+        held = getattr(pl_module, "parts_held_at_average", None)
+        if self._average_model is None or held is None:
+            return
+        for name in held():
+            average = getattr(self._average_model.module, name)
+            for mean, current in zip(average.parameters(), getattr(pl_module, name).parameters()):
+                current.data.copy_(mean.data)
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
         step = trainer.global_step

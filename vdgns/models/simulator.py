@@ -421,6 +421,12 @@ class VDGNS(Simulator):
             out (nothing they could move is trained), and the GNS alone trains on. The P of
             unseen videos then stops drifting while the GNS goes on learning. A training
             schedule, not a model: a ``--fork`` may set it. ``None``: trained throughout.
+        encoder_hold: which weights the encoder is held at (``encoder_steps``): ``"average"``,
+            the exponential moving average of its weights (``--ema_decay``) at the hold step,
+            copied into the encoder there, so the encoder is held at the weights that validation
+            and evaluation saw up to that step (and the average stays at them); ``"trained"``,
+            the weights training had reached at that step (the option's first form). Without
+            ``--ema_decay`` the two are the same. A schedule option like ``encoder_steps``.
     """
 
     model_name = "vdgns"
@@ -444,6 +450,7 @@ class VDGNS(Simulator):
         material_centre: float = 0.0,
         encoding_noise: float = 0.0,
         encoder_steps: int | None = None,
+        encoder_hold: str = "average",
     ) -> None:
         super().__init__(
             gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
@@ -471,6 +478,10 @@ class VDGNS(Simulator):
             raise ValueError(
                 f"model.encoder_steps={encoder_steps}: choose a number of steps >= 0 "
                 f"(null: the encoder trains throughout)"
+            )
+        if encoder_hold not in ENCODER_HOLDS:
+            raise ValueError(
+                f"model.encoder_hold={encoder_hold!r}: choose one of {', '.join(ENCODER_HOLDS)}"
             )
         ve = (
             video_encoder
@@ -505,7 +516,7 @@ class VDGNS(Simulator):
         p = self.video_encoder(video, lengths=lengths)
         if self.option("encoding_norm"):
             norm = self.encoding_norm
-            if self.training and p.shape[0] > 1:
+            if self.training and p.shape[0] > 1 and not self.encoder_held:
                 return norm(p)
             # evaluation, or a lone video (an epoch's last batch): the running statistics
             return F.batch_norm(
@@ -525,6 +536,15 @@ class VDGNS(Simulator):
         """In training, whether ``encoder_steps`` steps have been taken."""
         steps = self.option("encoder_steps")
         return self.training and steps is not None and self.global_step >= steps
+
+    def parts_held_at_average(self) -> tuple[str, ...]:
+        """The parts whose weights the moving average (``WeightEMA``) should set before this
+        training step: the video encoder and material head at the step the encoder is held
+        with ``encoder_hold: average``; none at every other step."""
+        steps = self.option("encoder_steps")
+        if steps is None or self.option("encoder_hold") != "average" or self.global_step != steps:
+            return ()
+        return tuple(n for n in ("video_encoder", "material_head") if hasattr(self, n))
 
     def physical_encoding(self, batch) -> Tensor:
         if self.encoder_held:
@@ -646,11 +666,15 @@ OPTIONS_BEFORE = {
     "encoding_noise": 0.0,
     "material_codes": None,
     "encoder_steps": None,
+    "encoder_hold": "trained",
 }
 
 #: Options that schedule training without changing what the model is: a ``--fork`` may give
 #: them other values than its source run's.
-SCHEDULE_OPTIONS = frozenset({"encoder_steps"})
+SCHEDULE_OPTIONS = frozenset({"encoder_steps", "encoder_hold"})
+
+#: ``model.encoder_hold``'s choices.
+ENCODER_HOLDS = ("average", "trained")
 
 
 def checkpoint_hparams(kind: str, hparams: dict) -> dict:
