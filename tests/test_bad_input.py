@@ -291,7 +291,7 @@ def test_a_held_encoder_keeps_the_weight_average(tiny_data, tmp_path, monkeypatc
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    common = ["--model", "vdgns", *_tiny_fit_args(tiny_data, tmp_path, uri), "--ema_decay", "0.5"]
+    common = ["--model", "vdgns", *_tiny_fit_args(tiny_data, tmp_path, uri), "--ema_decay", "0.9"]
     source = fit.main([*common, "--trainer.max_epochs", "1"])
     (src_ckpt,) = (tmp_path / "ck").glob(f"*/{source}/last.ckpt")
     before = torch.load(src_ckpt, map_location="cpu", weights_only=False)

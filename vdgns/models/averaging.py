@@ -34,10 +34,10 @@ class WeightEMA(EMAWeightAveraging):
     ``trainer.test`` after fit, which would test the un-averaged weights; here a checkpoint
     loaded outside fit keeps its averaged ``state_dict``.
 
-    A module may ask for some of its parts to be set to their average before a training step
-    (``parts_held_at_average()``, e.g. a VDGNS whose video encoder is held from that step on):
-    their parameters are then copied from the average, which a part that no longer trains
-    keeps.
+    A module may ask for some of its parts to be held at their average from some training step
+    on (``parts_held_at_average()``, e.g. a VDGNS whose video encoder is held from that step):
+    before each such step their parameters are copied from the average, and after it the
+    average is set back to them, so that neither moves, not even by the rounding of the update.
     """
 
     def __init__(self, decay: float = 0.999):
@@ -46,20 +46,33 @@ class WeightEMA(EMAWeightAveraging):
         super().__init__(decay=decay, use_buffers=False)
         self.decay = decay
 
+    def _held_pairs(self, pl_module, names: tuple[str, ...]):
+        """(average, current) parameter pairs of the named parts of ``pl_module``."""
+        for name in names:
+            average = getattr(self._average_model.module, name)
+            yield from zip(average.parameters(), getattr(pl_module, name).parameters())
+
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx: int) -> None:
         held = getattr(pl_module, "parts_held_at_average", None)
-        if self._average_model is None or held is None:
-            return
-        for name in held():
-            average = getattr(self._average_model.module, name)
-            for mean, current in zip(average.parameters(), getattr(pl_module, name).parameters()):
-                current.data.copy_(mean.data)
+        self._held = held() if held is not None and self._average_model is not None else ()
+        for mean, current in self._held_pairs(pl_module, self._held):
+            current.data.copy_(mean.data)
+
+    def _keep_held(self, pl_module) -> None:
+        # decay * w + (1 - decay) * w rounds away from w: put the held parts back exactly
+        for mean, current in self._held_pairs(pl_module, getattr(self, "_held", ())):
+            mean.data.copy_(current.data)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
+        super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+        self._keep_held(pl_module)
 
     def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
         step = trainer.global_step
         pending = step > self._latest_update_step and self.should_update(step_idx=step - 1)
         if self._average_model is not None and pending and not trainer.validating:
             self._average_model.update_parameters(pl_module)
+            self._keep_held(pl_module)
             self._latest_update_step = step
             state = checkpoint.get("callbacks", {}).get(self.state_key)
             if state is not None:

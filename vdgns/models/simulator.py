@@ -538,11 +538,11 @@ class VDGNS(Simulator):
         return self.training and steps is not None and self.global_step >= steps
 
     def parts_held_at_average(self) -> tuple[str, ...]:
-        """The parts whose weights the moving average (``WeightEMA``) should set before this
-        training step: the video encoder and material head at the step the encoder is held
-        with ``encoder_hold: average``; none at every other step."""
+        """The parts the moving average (``WeightEMA``) holds at their average in this training
+        step: the video encoder and material head from the step the encoder is held with
+        ``encoder_hold: average`` on; none before, or with ``encoder_hold: trained``."""
         steps = self.option("encoder_steps")
-        if steps is None or self.option("encoder_hold") != "average" or self.global_step != steps:
+        if steps is None or self.option("encoder_hold") != "average" or self.global_step < steps:
             return ()
         return tuple(n for n in ("video_encoder", "material_head") if hasattr(self, n))
 
