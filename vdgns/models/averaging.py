@@ -45,6 +45,7 @@ class WeightEMA(EMAWeightAveraging):
             raise UsageError(f"--ema_decay {decay} must lie in (0, 1), e.g. 0.999")
         super().__init__(decay=decay, use_buffers=False)
         self.decay = decay
+        self._held: tuple[str, ...] = ()  # the parts held at their average in this step
 
     def _held_pairs(self, pl_module, names: tuple[str, ...]):
         """(average, current) parameter pairs of the named parts of ``pl_module``."""
@@ -60,7 +61,7 @@ class WeightEMA(EMAWeightAveraging):
 
     def _keep_held(self, pl_module) -> None:
         # decay * w + (1 - decay) * w rounds away from w: put the held parts back exactly
-        for mean, current in self._held_pairs(pl_module, getattr(self, "_held", ())):
+        for mean, current in self._held_pairs(pl_module, self._held):
             mean.data.copy_(current.data)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
