@@ -541,8 +541,7 @@ class VDGNS(Simulator):
         """The parts the moving average (``WeightEMA``) holds at their average in this training
         step: the video encoder and material head from the step the encoder is held with
         ``encoder_hold: average`` on; none before, or with ``encoder_hold: trained``."""
-        steps = self.option("encoder_steps")
-        if steps is None or self.option("encoder_hold") != "average" or self.global_step < steps:
+        if not self.encoder_held or self.option("encoder_hold") != "average":
             return ()
         return tuple(n for n in ("video_encoder", "material_head") if hasattr(self, n))
 
