@@ -19,6 +19,7 @@ means copied from docs/results.md): the interval then draws the pairs only
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 from pathlib import Path
 
@@ -33,6 +34,7 @@ KEEP = ("mean", "ci_low", "ci_high", "n_trajectories", "trajectories")
 def export(run_id: str, seed: int, out: Path, tracking_uri: str | None) -> None:
     import mlflow
 
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(tracking_uri)
     run = tracking.get_run(uri, run_id)
     with tempfile.TemporaryDirectory() as tmp:
