@@ -77,6 +77,8 @@ def table(pairs: list[tuple[str, str]]) -> None:
                 f"{pv} / {pb}: --vdgns takes VDGNS records and --baseline baseline records "
                 f"(these are {v['model']} and {b['model']})"
             )
+        if v.get("seed") != b.get("seed"):
+            print(f"WARNING: {pv} is seed {v.get('seed')}, {pb} seed {b.get('seed')}\n")
     hashes = {r.get("dataset_hash") for pair in records for r in pair} - {None}
     if len(hashes) > 1:
         print(f"WARNING: the records come from {len(hashes)} different data sets: {hashes}\n")
