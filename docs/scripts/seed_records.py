@@ -7,7 +7,7 @@ one-step MSE and its per-trajectory sums and state counts, from the run's
 ``evaluation/one_step.json``) with the run id, model, seed, code version and data set hash.
 
     # write a record of an evaluated run (from the store it lives in)
-    python docs/scripts/seed_records.py export RUN_ID --seed 0 --out docs/runs/NAME.json
+    python docs/scripts/seed_records.py export RUN_ID --out docs/runs/NAME.json
     # the ratio of the seeds' means, with the interval vdgns.compare --vdgns A B --baseline X Y gives
     python docs/scripts/seed_records.py table --vdgns V0.json V1.json --baseline B0.json B1.json
 
@@ -31,7 +31,7 @@ from vdgns.evaluation.metrics import pairs_ratio, pairs_to_markdown
 KEEP = ("mean", "ci_low", "ci_high", "n_trajectories", "trajectories")
 
 
-def export(run_id: str, seed: int, out: Path, tracking_uri: str | None) -> None:
+def export(run_id: str, seed: int | None, out: Path, tracking_uri: str | None) -> None:
     import mlflow
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
@@ -40,6 +40,9 @@ def export(run_id: str, seed: int, out: Path, tracking_uri: str | None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         one = _read_json(mlflow.MlflowClient(tracking_uri=uri), run_id, ONE_STEP, tmp)
     tags = run.data.tags
+    if seed is None:  # the training seed the run recorded (vdgns.fit's --seed_everything)
+        seed = run.data.params.get("seed_everything", tags.get("seed"))
+        seed = None if seed in (None, "None") else int(seed)
     record = {
         "run_id": run_id,
         "model": tags.get("model"),
@@ -103,7 +106,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_option("action", choices=["export", "table"], help="export a run's record, or the table")
     p.add_option("run_id", nargs="?", help="export: the evaluated run")
-    p.add_option("--seed", type=int, help="export: the run's training seed")
+    p.add_option(
+        "--seed", type=int, help="export: the run's training seed (default: the one it recorded)"
+    )
     p.add_option("--out", type=Path, help="export: the record to write")
     p.add_option("--vdgns", nargs="+", metavar="RECORD", help="table: the VDGNS records")
     p.add_option("--baseline", nargs="+", metavar="RECORD",
@@ -111,8 +116,8 @@ def main(argv: list[str] | None = None) -> None:
     add_tracking_argument(p)
     args = p.parse_args(argv)
     if args.action == "export":
-        if not (args.run_id and args.seed is not None and args.out):
-            p.error("export needs RUN_ID, --seed and --out")
+        if not (args.run_id and args.out):
+            p.error("export needs RUN_ID and --out")
         export(args.run_id, args.seed, args.out, args.mlflow.tracking_uri)
     else:
         if not args.vdgns or len(args.vdgns) != len(args.baseline or []):
