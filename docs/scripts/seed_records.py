@@ -91,12 +91,12 @@ def table(pairs: list[tuple[str, str]]) -> None:
         m: pairs_ratio([(v["one_step"][m], b["one_step"][m]) for v, b in records])
         for m in materials
     }
-    for i, (v, b) in enumerate(records):
+    labels = [str(v.get("seed", i)) for i, (v, _) in enumerate(records)]  # the table's columns
+    for label, (v, b) in zip(labels, records):
         print(
-            f"pair {i + 1}: seed {v.get('seed')}, VDGNS {v['run_id'][:8]}, baseline {b['run_id'][:8]}"
+            f"pair {label}: seed {v.get('seed')}, VDGNS {v['run_id'][:8]}, baseline {b['run_id'][:8]}"
         )
     print()
-    labels = [str(v.get("seed", i)) for i, (v, _) in enumerate(records)]
     print(pairs_to_markdown(result, labels))
 
 
