@@ -5,10 +5,12 @@ over the state's particles -- one acceleration of the whole body, a wrong total 
 the rest (the error of the body's shape). Per material, and per fifth of the states ordered by
 their mean speed, this prints the MSE of the VDGNS run (Table 1's pairing with another video of
 the material, and the material's mean P over its test videos) and of the baseline, the part of
-each that is the mean, and the VDGNS/baseline ratio of the whole and of the rest. With ``--towards MATERIAL``, for that material's states and each model fed its own
-material codes (the VDGNS's materials' mean P, the baseline's one-hot), the median cosine between
-the per-state mean error and the change of the per-state mean prediction when the code is
-switched to another material's: positive where the error leans the way that material would.
+each that is the mean, and the VDGNS/baseline ratio of the whole and of the rest.
+
+With ``--towards MATERIAL``, for that material's states and each model fed its own material
+codes (the VDGNS's materials' mean P, the baseline's one-hot), the median cosine between the
+per-state mean error and the change of the per-state mean prediction when the code is switched
+to another material's: positive where the error leans the way that material would.
 
 Usage: python docs/scripts/mean_error.py VDGNS_RUN_ID BASELINE_RUN_ID [--stride N] [--towards M]
 """
@@ -28,16 +30,18 @@ from vdgns.simulate import load_trained_run
 
 def _errors(model, dm, ds, states, videos, table):
     """(S,) MSE, (S,) squared per-state mean error and (S, D) per-state mean error."""
-    mse, mean = np.empty(len(states)), np.empty((len(states), 2))
+    mse, mean = np.empty(len(states)), None
     for index, err, owner in studies.state_errors(model, dm, ds, states, videos, table):
         n = len(index)
         mse[index] = studies._per_state_mean(err.pow(2).mean(1), owner, n).cpu().numpy()
         centre = [studies._per_state_mean(err[:, d], owner, n) for d in range(err.shape[1])]
+        if mean is None:
+            mean = np.empty((len(states), err.shape[1]))
         mean[index] = torch.stack(centre, 1).cpu().numpy()
     return mse, (mean**2).mean(1), mean
 
 
-def _codes(model, ds, table):
+def _codes(ds, table):
     """Each material's code for every trajectory: ``{k: (K, P) table}``, the materials' mean P
     over the split's videos (VDGNS) or the one-hot (baseline)."""
     if table is None:
@@ -52,7 +56,7 @@ def _codes(model, ds, table):
 def _leaning(model, dm, ds, states, videos, table, own: int) -> dict[int, np.ndarray]:
     """(S,) cosine per other material k between the per-state mean error with material ``own``'s
     code and the change of the per-state mean prediction from ``own``'s code to k's."""
-    codes = _codes(model, ds, table)
+    codes = _codes(ds, table)
     error = _errors(model, dm, ds, states, videos, codes[own])[2]
     out = {}
     for k, code in codes.items():
@@ -74,12 +78,17 @@ def main(argv: list[str] | None = None) -> None:
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     rows: dict[str, tuple[np.ndarray, ...]] = {}
     leaning: dict[str, dict[int, np.ndarray]] = {}
+    first = None  # the VDGNS run's test split
     for run_id in (args.vdgns_run, args.baseline_run):
         trained = load_trained_run(uri, run_id)
         model = trained.model.eval()
         dm = datamodule_from_run(trained.config, None, verify=False)
         ds = dm.dataset("test", args.stride)
         states = np.arange(len(ds))
+        if first is None:
+            first = ds
+        elif len(ds) != len(first) or not np.array_equal(ds.material_index, first.material_index):
+            raise SystemExit(f"run {run_id}: its test split is not that of run {args.vdgns_run}")
         videos = ds.draw_videos(states, np.random.default_rng(0))  # Table 1's draw
         with torch.no_grad():
             table = studies._video_table(model, ds)
@@ -94,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
                 rows["baseline"] = _errors(model, dm, ds, states, videos, None)
                 continue
             rows["VDGNS"] = _errors(model, dm, ds, states, videos, table)
-            codes = _codes(model, ds, table)  # each video's material's mean P
+            codes = _codes(ds, table)  # each video's material's mean P
             mean = torch.stack([codes[int(k)][0] for k in ds.material_index])
             rows["VDGNS, mean P"] = _errors(model, dm, ds, states, videos, mean)
     speed, material, cached = np.empty(len(states)), np.empty(len(states), int), -1
