@@ -31,9 +31,8 @@ from vdgns.config import (
     add_run_arguments,
     add_tracking_argument,
 )
+from vdgns.data.schema import REST_SPEED
 
-#: A state is at rest when no particle moves more than this (box units per frame) at ``start``.
-REST_SPEED = 1e-4
 #: A pile stays at rest when no particle moves more than this times the solver's own motion.
 TOLERANCE_FACTOR = 2.0
 #: Downward velocities (box units per frame) given to the resting pile by :func:`probe`.

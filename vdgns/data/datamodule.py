@@ -25,6 +25,7 @@ from vdgns.data.dataset import (
     StateDataset,
     collate,
     resolve_root,
+    window_speed,
 )
 from vdgns.data.features import Graph, NoiseConfig, Stats, build_graph
 
@@ -44,6 +45,8 @@ class Batch:
     trajectory: Tensor
     video_trajectory: Tensor
     frame: Tensor
+    #: (S,) the fastest particle velocity of each state's input window, before any noise
+    speed: Tensor | None = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -265,6 +268,7 @@ class VideoStateDataModule(L.LightningDataModule):
             trajectory=raw["trajectory"],
             video_trajectory=raw["video_trajectory"],
             frame=raw["frame"],
+            speed=window_speed(raw["window"], raw["batch"], len(raw["material"])),
         )
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> Batch:

@@ -311,6 +311,14 @@ class PairedSampler(DistributedSampler):
         return iter(zip(codes[mine].tolist(), seeds[mine].tolist()))
 
 
+def window_speed(window: torch.Tensor, batch: torch.Tensor, num_states: int) -> torch.Tensor:
+    """(S,) the fastest particle velocity of each state's input window ``(N, C + 1, 2)``
+    (positions x_{t-C} .. x_t of the states ``batch`` numbers), in box units per frame."""
+    speed = (window[:, 1:] - window[:, :-1]).norm(dim=2).amax(1)
+    out = torch.zeros(num_states, dtype=speed.dtype, device=speed.device)
+    return out.scatter_reduce_(0, batch, speed, "amax", include_self=True)
+
+
 def collate(samples: list[dict]) -> dict:
     """Concatenate states of different particle counts into one flat batch."""
     sizes = torch.tensor([s["window"].shape[0] for s in samples])

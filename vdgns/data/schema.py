@@ -39,6 +39,9 @@ FORMAT = "vdgns-trajectories"
 SCHEMA_VERSION = 1
 #: Material classes; the class index (one-hot position) is the index in this tuple (paper Table 1 order).
 MATERIALS: tuple[str, ...] = ("water", "snow", "sand", "elastic")
+#: A state is at rest when no particle of its input window moves faster than this (box units
+#: per frame): the resting-pile check (``vdgns.resting``) and ``model.rest_weight``.
+REST_SPEED = 1e-4
 #: Split names. A split's position here is part of every trajectory seed: append, never reorder.
 SPLITS: tuple[str, ...] = ("train", "test", "sweep", "val")
 METADATA_FILE = "metadata.json"

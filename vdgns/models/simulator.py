@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
 from vdgns.data.features import Graph, Stats, node_feature_size
-from vdgns.data.schema import MATERIALS
+from vdgns.data.schema import MATERIALS, REST_SPEED
 from vdgns.models import GNS, VideoEncoder
 
 LOSSES = ("normalized", "raw")
@@ -123,6 +123,13 @@ class Simulator(L.LightningModule):
             after it. Without it a material's weight is set by its impacts, and its states at
             rest (sand, snow) count for little: their error, the bias that makes a pile drift,
             is left unfitted.
+        rest_weight: per material, a factor on the loss weight of its training states at rest
+            (no particle of the input window faster than :data:`~vdgns.data.schema.REST_SPEED`),
+            e.g. ``{snow: 20}``; materials not named keep the factor 1. A still pile's target
+            is two orders of magnitude smaller than a moving state's, so where a material's
+            states after the first second are mostly moving (snow), its still piles count for
+            almost nothing in the loss, and their small acceleration error, which a rollout
+            integrates into a drift, is left unfitted. None: no factor (the recipe).
     """
 
     model_name = "simulator"
@@ -143,8 +150,22 @@ class Simulator(L.LightningModule):
         lr_decay: float = 0.95,
         material_balance: float = 0.0,
         phase_balance: bool = False,
+        rest_weight: dict[str, float] | None = None,
     ) -> None:
         super().__init__()
+        factors = torch.ones(len(MATERIALS))
+        for name, factor in (rest_weight or {}).items():
+            if name not in MATERIALS:
+                raise ValueError(
+                    f"model.rest_weight: unknown material {name!r}; choose among {MATERIALS}"
+                )
+            if not factor > 0:
+                raise ValueError(
+                    f"model.rest_weight.{name}={factor}: choose a factor > 0 (1: as moving states)"
+                )
+            factors[MATERIALS.index(name)] = float(factor)
+        # not persistent: the factors are hyper-parameters, so checkpoints keep their keys
+        self.register_buffer("rest_factor", factors, persistent=False)
         if phase_balance and not material_balance:
             raise ValueError(
                 "model.phase_balance=true weights the materials' phases: set model.material_balance "
@@ -250,7 +271,7 @@ class Simulator(L.LightningModule):
             sq = (pred - stats.normalise_acc(target)).pow(2)
         else:
             sq = (stats.denormalise_acc(pred) - target).pow(2)
-        if self.material_balance:
+        if self.material_balance or self.option("rest_weight"):
             sq = sq * self.state_weight(batch)[batch.graph.batch].unsqueeze(1)
         loss = sq.mean() + self.auxiliary_loss(batch, encoding)
         err = (stats.denormalise_acc(pred.detach()) - target).pow(2).mean(1)  # (N,)
@@ -265,11 +286,17 @@ class Simulator(L.LightningModule):
         return encoding
 
     def state_weight(self, batch) -> Tensor:
-        """(S,) loss weight of every state of the batch (``material_balance``)."""
-        w = self.material_weight[batch.material]
+        """(S,) loss weight of every state of the batch (``material_balance``, ``rest_weight``)."""
+        if not self.material_balance:
+            w = torch.ones(batch.num_states, device=batch.material.device)
+        else:
+            w = self.material_weight[batch.material]
         if self.option("phase_balance"):
             early = batch.frame.to(w.device) < self.phase_frame
             w = torch.where(early, self.first_second_weight[batch.material], w)
+        if self.option("rest_weight"):
+            still = batch.speed.to(w.device) < REST_SPEED
+            w = torch.where(still, w * self.rest_factor[batch.material], w)
         return w
 
     def auxiliary_loss(self, batch, encoding: Tensor) -> Tensor | float:
@@ -391,7 +418,7 @@ class VDGNS(Simulator):
             sees it (a ``BatchNorm1d`` without scale and shift; running statistics in
             evaluation), so that P cannot shrink to a constant the GNS ignores. ``False``: the
             paper's P, the encoder's tanh output as it is.
-        phase_balance: see :class:`Simulator`.
+        phase_balance, rest_weight: see :class:`Simulator`.
         material_supervision: weight of a cross-entropy that asks a linear classifier to tell
             the paired video's material from P, added to the training loss. It uses no label
             the paper's training does not: the class-matched pairing already draws each video
@@ -451,9 +478,18 @@ class VDGNS(Simulator):
         encoding_noise: float = 0.0,
         encoder_steps: int | None = None,
         encoder_hold: str = "average",
+        rest_weight: dict[str, float] | None = None,
     ) -> None:
         super().__init__(
-            gns, encoding_dim, history, loss, lr, lr_decay, material_balance, phase_balance
+            gns,
+            encoding_dim,
+            history,
+            loss,
+            lr,
+            lr_decay,
+            material_balance,
+            phase_balance,
+            rest_weight,
         )
         if encoding_noise < 0:
             raise ValueError(
@@ -619,9 +655,18 @@ class Baseline(Simulator):
         material_balance: float = 0.0,
         phase_balance: bool = False,
         material_codes: dict[str, list[float]] | None = None,
+        rest_weight: dict[str, float] | None = None,
     ) -> None:
         super().__init__(
-            gns, len(MATERIALS), history, loss, lr, lr_decay, material_balance, phase_balance
+            gns,
+            len(MATERIALS),
+            history,
+            loss,
+            lr,
+            lr_decay,
+            material_balance,
+            phase_balance,
+            rest_weight,
         )
         self.save_hyperparameters(logger=False)
         codes = torch.eye(len(MATERIALS))
@@ -666,6 +711,7 @@ OPTIONS_BEFORE = {
     "material_codes": None,
     "encoder_steps": None,
     "encoder_hold": "trained",
+    "rest_weight": None,
 }
 
 #: Options that schedule training without changing what the model is: a ``--fork`` may give
