@@ -1,5 +1,5 @@
 """The LightningModules ``VDGNS`` and ``Baseline`` on the real tiny data set: the loss and
-its gradients, ``material_balance``, ``phase_balance``, ``material_supervision``,
+its gradients, ``material_balance``, ``phase_balance``, ``rest_weight``, ``material_supervision``,
 ``material_compactness``, ``material_centre``, ``encoding_noise``, ``encoding_norm``, the
 baseline's ``material_codes``, models pickled before the newer options, and a few hundred training
 steps lowering the loss."""
@@ -14,7 +14,7 @@ import torch
 from tests.conftest import bare_trainer, batches, trained_briefly
 from vdgns.data.datamodule import VideoStateDataModule
 from vdgns.data.dataset import collate
-from vdgns.data.schema import MATERIALS
+from vdgns.data.schema import MATERIALS, REST_SPEED
 from vdgns.models.simulator import (
     CENTRE_DECAY,
     TABLE2,
@@ -151,6 +151,70 @@ def test_phase_balance_weights_each_material_and_phase(tiny_data, tmp_path):
     assert "first_second_weight" not in Baseline(material_balance=1.0).state_dict()
     with pytest.raises(ValueError, match="material_balance"):
         Baseline(phase_balance=True)
+
+
+def test_rest_weight_multiplies_the_weight_of_states_at_rest(tiny_data, tmp_path):
+    """``model.rest_weight``: a state's speed is its window's fastest particle velocity before
+    the noise; a state of a named material slower than ``REST_SPEED`` has its loss weight
+    multiplied by the factor (with and without ``material_balance``); the loss is the weighted
+    mean; the factors are hyper-parameters, not checkpoint keys; a bad factor stops loudly."""
+    L.seed_everything(0)
+    dm = VideoStateDataModule(root=str(tiny_data), batch_size=8, train_first_frame=0)
+    dm.setup("fit")
+    ds = dm.dataset("train")
+    last = len(ds.frames) - 1
+    picks = [
+        (k * len(ds.frames) + j) * ds.n_traj + int(ds.candidates[k][0])
+        for k in range(ds.n_traj)
+        for j in (0, last)
+    ]
+    samples = [ds[i] for i in picks]
+    for s in samples[::3]:  # hold every third state still: its window is its newest frame
+        s["window"][:] = s["window"][:, -1:].clone()
+    raw = collate(samples)
+    batch = dm.make_batch(raw, dm.noise, stats=dm.stats)
+    plain = torch.tensor(
+        [(s["window"][:, 1:] - s["window"][:, :-1]).norm(dim=2).max().item() for s in samples]
+    )
+    assert torch.allclose(batch.speed, plain)  # the clean window's, not the noisy one's
+    still = batch.speed < REST_SPEED
+    name = MATERIALS[int(batch.material[0])]
+    named = batch.material == MATERIALS.index(name)
+    assert (still & named).any() and (~still & named).any() and (still & ~named).any()
+
+    path = tmp_path / "rest.ckpt"
+    for balance in (0.0, 1.0):
+        ref = Baseline(lr=1e-3, material_balance=balance, phase_balance=bool(balance))
+        model = Baseline(
+            lr=1e-3,
+            material_balance=balance,
+            phase_balance=bool(balance),
+            rest_weight={name: 20.0},
+        )
+        if balance:
+            trainer = bare_trainer(2)
+            trainer.fit(model, datamodule=dm)
+            trainer.save_checkpoint(path)
+            ref.load_state_dict(model.state_dict())  # the same keys: the factors are not saved
+            base = ref.state_weight(batch)
+        else:
+            model.set_stats(dm.stats)
+            base = torch.ones(batch.num_states)
+        expect = torch.where(still & named, 20.0 * base, base)
+        assert torch.equal(model.state_weight(batch), expect)
+        batch = dm.make_batch(raw, None, stats=model.stats)
+        loss, _ = model.model_step(batch)
+        with torch.no_grad():
+            pred = model.predict_normalized(batch.graph, model.physical_encoding(batch))
+            sq = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2)
+            manual = (sq * model.state_weight(batch)[batch.graph.batch][:, None]).mean()
+        assert abs(loss.item() - manual.item()) < 1e-6 * manual.item()
+    again = Baseline.load_from_checkpoint(path, weights_only=False)
+    assert torch.equal(again.rest_factor, model.rest_factor)
+    assert again.rest_factor[MATERIALS.index(name)] == 20.0
+    for bad, match in (({"mud": 2.0}, "unknown material 'mud'"), ({"snow": 0.0}, "snow=0.0")):
+        with pytest.raises(ValueError, match=match):
+            Baseline(rest_weight=bad)
 
 
 def test_material_supervision_trains_p_to_tell_the_material(dm):
