@@ -91,6 +91,21 @@ def _windows(ds, trajs: Sequence[int], start: int, c: int):
     return window, batch, np.cumsum([0, *sizes])
 
 
+def encodings(model, ds, trajs: Sequence[int]):
+    """(K, P) P of each trajectory: a VDGNS's, from a video of another trajectory of its
+    material (drawn with seed 0, as Table 1 pairs them); the baseline's one-hot."""
+    import torch
+
+    if model.takes_video:
+        from vdgns.evaluation.studies import _encode, _others_of_class, read_videos
+
+        rng = np.random.default_rng(0)
+        videos = [int(rng.choice(_others_of_class(ds.material_index, k))) for k in trajs]
+        return _encode(model, read_videos(ds, videos, None))
+    device = next(model.parameters()).device
+    return model.material_code(torch.as_tensor(ds.material_index[list(trajs)], device=device))
+
+
 def probe(model, window, batch, encoding) -> dict[str, float]:
     """Mean predicted vertical acceleration (box units per frame^2) of the pile's bottom
     particles (within :data:`BOTTOM` of the floor): at rest, pressed :data:`PROBE_PRESS` into
@@ -132,9 +147,6 @@ def resting_pile(
     tolerance_factor: float = TOLERANCE_FACTOR,
 ) -> RestingResult:
     """The resting-pile check and :func:`probe` of ``model`` on the at-rest ``material`` states."""
-    import torch
-
-    from vdgns.data.schema import MATERIALS
     from vdgns.evaluation.studies import evaluating
     from vdgns.models.rollout import rollout
 
@@ -155,17 +167,9 @@ def resting_pile(
         solver.append(float(np.linalg.norm(p - p[0], axis=2).max()))
     tolerance = tolerance_factor * max(solver)
     device = next(model.parameters()).device
-    index = torch.full((len(trajs),), MATERIALS.index(material), device=device)
     motion, height, passed = {}, {}, {}
     with evaluating(model):
-        if model.takes_video:
-            from vdgns.evaluation.studies import _encode, _others_of_class, read_videos
-
-            rng = np.random.default_rng(0)
-            videos = [int(rng.choice(_others_of_class(ds.material_index, k))) for k in trajs]
-            encoding = _encode(model, read_videos(ds, videos, None))
-        else:
-            encoding = model.material_code(index)
+        encoding = encodings(model, ds, trajs)
         found = probe(model, window.to(device), batch.to(device), encoding)
         for key, walls in (("no_walls", False), ("walls", True)):
             pred, _ = rollout(
