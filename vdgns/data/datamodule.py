@@ -46,7 +46,7 @@ class Batch:
     video_trajectory: Tensor
     frame: Tensor
     #: (S,) the fastest particle velocity of each state's input window, before any noise
-    speed: Tensor | None = None
+    speed: Tensor
     extra: dict = field(default_factory=dict)
 
     @property
