@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> None:
             sq = (pred - model.stats.normalise_acc(batch.graph.target)).pow(2).mean(1)
             n = torch.bincount(batch.graph.batch, minlength=batch.num_states)
             err = torch.zeros(batch.num_states).index_add_(0, batch.graph.batch, sq) / n
-            weight = model.state_weight(batch) if model.material_balance else torch.ones(len(n))
+            weighted = model.material_balance or model.option("rest_weight")
+            weight = model.state_weight(batch) if weighted else torch.ones(len(n))
             group = torch.where(batch.speed < REST_SPEED, 2, (batch.frame < first).long())
             rows += zip(batch.material.tolist(), group.tolist(), err.tolist(), weight.tolist())
     r = np.array(rows)
