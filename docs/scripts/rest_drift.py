@@ -27,6 +27,22 @@ from vdgns.simulate import load_trained_run
 STEPS = (1, 2, 3, 5, 10, 20, 50, 100, 200, 300)
 
 
+def pile_rollout(uri: str, run_id: str, material: str, start: int, steps: int):
+    """The resting-pile check's rollout of a run (walls in the integrator): the trained run, the
+    test split, the at-rest trajectories, their window ``(N, C + 1, 2)``, the predicted
+    positions ``(steps, N, 2)`` and each pile's particle span (``bounds``)."""
+    trained = load_trained_run(uri, run_id)
+    model = trained.model
+    ds = VideoStateDataModule(root=str(trained.data_root(None))).dataset("test")
+    trajs = at_rest(ds, material, start)
+    window, batch, bounds = _windows(ds, trajs, start, ds.history)
+    with evaluating(model):
+        pred, _ = rollout(
+            model, window, batch, encodings(model, ds, trajs), steps, escape=None, walls=True
+        )
+    return trained, ds, trajs, window, pred.cpu(), bounds
+
+
 def main(argv: list[str] | None = None) -> None:
     p = CommandParser(prog="python docs/scripts/rest_drift.py", description=__doc__.split("\n")[0])
     p.add_option("run_ids", nargs="+", help="runs of vdgns.fit")
@@ -36,17 +52,10 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     for run_id in args.run_ids:
-        trained = load_trained_run(uri, run_id)
-        model = trained.model
-        ds = VideoStateDataModule(root=str(trained.data_root(None))).dataset("test")
-        trajs = at_rest(ds, args.material, args.start)
-        window, batch, bounds = _windows(ds, trajs, args.start, ds.history)
-        with evaluating(model):
-            pred, _ = rollout(
-                model, window, batch, encodings(model, ds, trajs), STEPS[-1], escape=None,
-                walls=True,
-            )  # fmt: skip
-        path = torch.cat([window[:, -1:].transpose(0, 1), pred.cpu()]).numpy()  # (T + 1, N, 2)
+        trained, ds, trajs, window, pred, bounds = pile_rollout(
+            uri, run_id, args.material, args.start, STEPS[-1]
+        )
+        path = torch.cat([window[:, -1:].transpose(0, 1), pred]).numpy()  # (T + 1, N, 2)
         v = np.diff(path, axis=0)  # v[s - 1]: the velocity of predicted step s
         speed = np.linalg.norm(v, axis=2)
         spans = list(zip(bounds[:-1], bounds[1:]))

@@ -14,14 +14,10 @@ Usage: python docs/scripts/rest_movers.py RUN_ID [RUN_ID ...] [--material snow]
 from __future__ import annotations
 
 import numpy as np
+from rest_drift import pile_rollout  # docs/scripts/rest_drift.py, beside this script
 
 from vdgns import tracking
 from vdgns.config import CommandParser, add_tracking_argument
-from vdgns.data.datamodule import VideoStateDataModule
-from vdgns.evaluation.studies import evaluating
-from vdgns.models.rollout import rollout
-from vdgns.resting import _windows, at_rest, encodings
-from vdgns.simulate import load_trained_run
 
 COLUMN = 0.01  # half width (box units) of the column above a particle
 
@@ -36,19 +32,13 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     for run_id in args.run_ids:
-        trained = load_trained_run(uri, run_id)
+        trained, _, trajs, window, pred, bounds = pile_rollout(
+            uri, run_id, args.material, args.start, args.steps
+        )
         model = trained.model
-        ds = VideoStateDataModule(root=str(trained.data_root(None))).dataset("test")
-        trajs = at_rest(ds, args.material, args.start)
-        window, batch, bounds = _windows(ds, trajs, args.start, ds.history)
-        with evaluating(model):
-            pred, _ = rollout(
-                model, window, batch, encodings(model, ds, trajs), args.steps, escape=None,
-                walls=True,
-            )  # fmt: skip
         start = window[:, -1].numpy()
-        motion = (pred.cpu() - window[:, -1][None]).norm(dim=2).numpy().max(0)  # (N,)
-        final = pred[-1].cpu().numpy() - start
+        motion = (pred - window[:, -1][None]).norm(dim=2).numpy().max(0)  # (N,)
+        final = pred[-1].numpy() - start
         lo, hi = model.stats.bounds[:, 0].numpy(), model.stats.bounds[:, 1].numpy()
         radius = model.stats.radius
         print(
