@@ -10,7 +10,7 @@ import torch
 
 from vdgns.data import schema
 from vdgns.data.dataset import collate
-from vdgns.data.features import NoiseConfig, build_graph
+from vdgns.data.features import NoiseConfig, build_graph, mirror_graph
 from vdgns.data.statistics import edge_attributes_np
 from vdgns.models import semi_implicit_euler
 
@@ -281,3 +281,25 @@ def test_clean_fraction_leaves_whole_states_without_velocity_noise(dm, kind):
     for bad in (1.0, -0.1):
         with pytest.raises(ValueError, match="clean_fraction"):
             NoiseConfig(clean_fraction=bad)
+
+
+def test_mirror_graph_is_the_graph_of_the_mirrored_window(dm):
+    """``mirror_graph`` (features only) equals ``build_graph`` of the window mirrored about the
+    middle of the box, x -> x_lo + x_hi - x: velocities, wall distances (left and right
+    swapped), edge vectors, positions and targets; mirroring twice gives the graph back."""
+    ds = dm.dataset("train")
+    raw = collate([ds[i * ds.n_traj + i] for i in range(0, len(ds), len(ds) // 6)])
+    stats = dm.stats.to(torch.float64)
+    window, target = raw["window"].double(), raw["target"].double()
+    g = build_graph(window, raw["batch"], stats, target)
+    mirrored = window.clone()
+    mirrored[..., 0] = stats.bounds[0].sum() - mirrored[..., 0]
+    flip = torch.tensor([-1.0, 1.0], dtype=torch.float64)
+    ref = build_graph(mirrored, raw["batch"], stats, target * flip, edge_index=g.edge_index)
+    ours = mirror_graph(g, stats)
+    for name in ("x", "edge_attr", "position", "velocity", "target"):
+        torch.testing.assert_close(getattr(ours, name), getattr(ref, name), atol=1e-9, rtol=0)
+    assert not torch.allclose(ours.x, g.x)  # the states are not symmetric themselves
+    back = mirror_graph(ours, stats)
+    torch.testing.assert_close(back.x, g.x, atol=1e-9, rtol=0)
+    torch.testing.assert_close(back.edge_attr, g.edge_attr, atol=1e-9, rtol=0)

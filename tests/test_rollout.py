@@ -128,6 +128,38 @@ def test_walls_on_the_gns_path(baseline, dm):
         np.testing.assert_array_equal(a["pred"][0][inside], b["pred"][0][inside])
 
 
+def test_a_mirror_averaged_rollout_is_the_mirror_of_the_mirrored_rollout(baseline, dm):
+    """With ``model.mirror_average`` the rollout (walls in the integrator) from a mirrored
+    window is, step after step, the mirror of the rollout from the window; the model trained
+    a few steps without the option is not, and the option leaves its weights alone."""
+    from vdgns.resting import _windows
+
+    ds = dm.dataset("test")
+    trajs = list(range(min(4, ds.n_traj)))
+    window, batch, _ = _windows(ds, trajs, 150, ds.history)
+    code = baseline.material_code(torch.as_tensor(ds.material_index[trajs]))
+    centre = float(baseline.stats.bounds[0].sum())
+
+    def mirrored(x):
+        x = x.clone()
+        x[..., 0] = centre - x[..., 0]
+        return x
+
+    model = copy.deepcopy(baseline)
+    runs = {}
+    for option in (False, True):
+        model.hparams.mirror_average = option
+        with torch.no_grad():
+            pred, _ = rollout(model, window, batch, code, 30, escape=None, walls=True)
+            pred_m, _ = rollout(model, mirrored(window), batch, code, 30, escape=None, walls=True)
+        runs[option] = (pred, mirrored(pred_m))
+    gap = {k: (b - p).abs().amax(dim=(1, 2)) for k, (p, b) in runs.items()}  # (steps,)
+    assert gap[True][0] < 1e-6  # the float rounding of the mirrored positions, integrated
+    assert (gap[True] < 1e-3 * gap[False]).all()
+    for a, b in zip(model.state_dict().values(), baseline.state_dict().values()):
+        assert torch.equal(a, b)
+
+
 def test_rollout_diagnostics(baseline, dm):
     res = studies.rollouts(baseline, dm, steps=12, frame_stride=5, keep=8, walls=False)
     ds = dm.dataset("test")

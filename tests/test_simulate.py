@@ -114,6 +114,20 @@ def test_baseline_takes_a_material_not_a_video(runs, tmp_path, capsys):
     assert "video: " in capsys.readouterr().out
 
 
+def test_mirror_average_flag(runs, tmp_path, capsys):
+    """``--mirror-average`` rolls the run out with ``model.mirror_average`` on: the same start,
+    another trajectory, and the output says so; without it, the run's own setting (off)."""
+    args = ("--disc", "0.4", "0.5", "0.2", "--material", "sand")
+    plain = simulate.main(sim_args(runs, "baseline", *args, "--out", str(tmp_path / "a.h5")))
+    assert "mirror-averaged" not in capsys.readouterr().out
+    mirrored = simulate.main(
+        sim_args(runs, "baseline", *args, "--mirror-average", "--out", str(tmp_path / "b.h5"))
+    )
+    assert "; mirror-averaged" in capsys.readouterr().out
+    np.testing.assert_array_equal(mirrored.initial_window, plain.initial_window)
+    assert np.abs(mirrored.positions - plain.positions).max() > 1e-6
+
+
 def test_video_conversions():
     rgba = np.random.default_rng(1).random((5, 64, 64, 4)).astype(np.float32)
     video, notes = to_model_video(rgba)

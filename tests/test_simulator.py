@@ -397,6 +397,34 @@ def test_encoding_noise_reaches_the_gns_in_training_only(dm):
         VDGNS(encoding_noise=-0.1)
 
 
+@pytest.mark.parametrize("kind", ["baseline", "vdgns"])
+def test_mirror_average_makes_predictions_mirror_symmetric_outside_training(dm, kind):
+    """``model.mirror_average``: in evaluation the prediction for a mirrored state is the
+    mirror of the prediction for the state, and it is the mean of the two single passes; in
+    training, and without the option, it is the single pass."""
+    from vdgns.data.features import mirror_graph
+
+    L.seed_everything(0)
+    model = (VDGNS if kind == "vdgns" else Baseline)(mirror_average=True)
+    model.set_stats(dm.stats)
+    batch = dm.make_batch(next(iter(dm.val_dataloader())))
+    g, gm = batch.graph, mirror_graph(batch.graph, model.stats)
+    flip = torch.tensor([-1.0, 1.0])
+    with torch.no_grad():
+        p = model.physical_encoding(batch)
+        model.eval()
+        acc, acc_m = model.predict_acceleration(g, p), model.predict_acceleration(gm, p)
+        torch.testing.assert_close(acc_m, acc * flip, atol=1e-9, rtol=1e-4)
+        model.hparams.mirror_average = False
+        single, single_m = model.predict_acceleration(g, p), model.predict_acceleration(gm, p)
+        torch.testing.assert_close(acc, 0.5 * (single + single_m * flip), atol=1e-9, rtol=1e-4)
+        assert not torch.allclose(single_m, single * flip, rtol=1e-3)  # the GNS alone is not
+        model.hparams.mirror_average = True
+        model.train()
+        torch.testing.assert_close(model.predict_acceleration(g, p), single)
+    assert "mirror_average" not in VDGNS().state_dict()
+
+
 def test_encoding_norm_standardises_p_over_the_batch(dm, tmp_path):
     """``model.encoding_norm``: in training P has mean 0 and std 1 over the batch's videos
     whatever the encoder outputs; in evaluation the running statistics apply (a lone video

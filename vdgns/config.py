@@ -180,6 +180,24 @@ def add_run_arguments(parser: CommandParser) -> None:
     )
 
 
+def add_mirror_argument(parser: CommandParser) -> None:
+    """``--model.mirror_average BOOL`` (``--mirror-average``): predict with the model's
+    ``mirror_average`` switched on or off (:class:`vdgns.models.simulator.Simulator`; it changes
+    no weight); default: as the run was trained."""
+    parser.add_option(
+        "--model.mirror_average",
+        "--mirror-average",
+        dest="mirror_average",
+        type=boolean,
+        nargs="?",
+        const=True,
+        default=None,
+        metavar="BOOL",
+        help="average every prediction over the state and its mirror image (default: the run's "
+        "model.mirror_average)",
+    )
+
+
 def add_data_arguments(
     parser: CommandParser,
     verify: bool = True,

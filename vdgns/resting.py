@@ -28,6 +28,7 @@ import numpy as np
 from vdgns.config import (
     CommandParser,
     add_data_arguments,
+    add_mirror_argument,
     add_run_arguments,
     add_tracking_argument,
 )
@@ -250,6 +251,7 @@ def _jsonable(r: RestingResult) -> dict:
 def parse_args(argv: list[str] | None = None):
     p = CommandParser("python -m vdgns.resting", __doc__.split("\n")[0], config_file=True)
     add_run_arguments(p)
+    add_mirror_argument(p)
     p.add_option("--materials", nargs="+", default=["sand", "snow"])
     p.add_option("--start", type=int, default=200, help="first frame (default 200: t = 2 s)")
     p.add_option("--steps", type=int, default=300, help="predicted frames (default 300)")
@@ -267,13 +269,16 @@ def main(argv: list[str] | None = None) -> list[RestingResult]:
     args = parse_args(argv)
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
-    trained = load_trained_run(uri, args.run_id, checkpoint=args.checkpoint)
+    trained = load_trained_run(
+        uri, args.run_id, checkpoint=args.checkpoint, mirror_average=args.mirror_average
+    )
     dm = VideoStateDataModule(root=str(trained.data_root(args.data.root)))
     results = [
         resting_pile(trained.model, dm, m, start=args.start, steps=args.steps)
         for m in args.materials
     ]
-    print(f"resting piles, {trained.model_name} run {args.run_id}\n")
+    mirror = ", mirror-averaged" if trained.model.option("mirror_average") else ""
+    print(f"resting piles, {trained.model_name} run {args.run_id}{mirror}\n")
     print(to_markdown(results))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

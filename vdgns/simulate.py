@@ -44,6 +44,7 @@ from vdgns import tracking
 from vdgns.config import (
     CommandParser,
     add_data_arguments,
+    add_mirror_argument,
     add_run_arguments,
     add_tracking_argument,
     boolean,
@@ -280,15 +281,22 @@ class TrainedRun:
 
 
 def load_trained_run(
-    uri: str, run_id: str, device: str = "cpu", checkpoint: str | None = None
+    uri: str,
+    run_id: str,
+    device: str = "cpu",
+    checkpoint: str | None = None,
+    mirror_average: bool | None = None,
 ) -> TrainedRun:
     """The run's model (:func:`vdgns.tracking.load_model`: ``checkpoint``, else the logged
-    model, else a checkpoint artifact) in eval mode and the run's data set metadata."""
+    model, else a checkpoint artifact) in eval mode and the run's data set metadata.
+    ``mirror_average``: the model's option of that name set so (None: as trained)."""
     import mlflow
 
     run = tracking.get_run(uri, run_id)
     model = tracking.load_model(uri, run, checkpoint, device)
     model.to(device).eval()
+    if mirror_average is not None:
+        model.hparams.mirror_average = bool(mirror_average)
     client = mlflow.MlflowClient(tracking_uri=uri)
     metadata = {}
     if "metadata.json" in {a.path for a in client.list_artifacts(run_id)}:
@@ -595,6 +603,7 @@ def _parser() -> CommandParser:
         config_file=True,
     )
     add_run_arguments(p)
+    add_mirror_argument(p)
     v = p.add_mutually_exclusive_group()
     v.add_option("--video", type=Path, help="video file: .npy/.npz (F, H, W, 3), .gif, .mp4")
     v.add_option("--test_video", type=int, metavar="K", help="the video of test trajectory K")
@@ -699,7 +708,9 @@ def simulate(args: Namespace) -> tuple[Simulation, TrainedRun]:
         raise SimulationError(f"--seconds {args.seconds:g} must be positive")
     uri = tracking.resolve_tracking_uri(args.mlflow.tracking_uri)
     tracking.prepare_store(uri)
-    trained = load_trained_run(uri, args.run_id, args.device, args.checkpoint)
+    trained = load_trained_run(
+        uri, args.run_id, args.device, args.checkpoint, mirror_average=args.mirror_average
+    )
     n_steps = max(1, round(args.seconds / trained.dt))
 
     if args.test_state is not None:
@@ -766,7 +777,10 @@ def main(argv: list[str] | None = None) -> Simulation:
     from vdgns.models.rollout import WALLS
 
     walls = "on" if (WALLS if args.walls is None else args.walls) else "off"
-    print(f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}; integrator walls {walls}")
+    mirror = "; mirror-averaged" if trained.model.option("mirror_average") else ""
+    print(
+        f"rollout:  {t} frames ({t * trained.dt:.2f} s): {status}; integrator walls {walls}{mirror}"
+    )
     if sim.error is not None and len(sim.error):
         print(
             f"error:    Wasserstein-1 to the truth at t = {sim.time[len(sim.error) - 1]:.2f} s: "

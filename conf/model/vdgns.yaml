@@ -24,6 +24,7 @@ model:
   material_balance: 0.0       # loss weight of material m: (its mean squared target)^-b; 0: the paper's pooled MSE
   phase_balance: false        # true (with material_balance): one weight per material within and after the first second
   rest_weight: null           # {material: factor} on the loss weight of its training states at rest (e.g. {snow: 20}); null: none
+  mirror_average: false       # true: outside training every prediction is the mean over the state and its mirror image (2 passes)
   material_supervision: 1.0   # weight of a cross-entropy telling the paired video's material from P; 0: the paper
   material_compactness: 0.0   # weight of P's within-material share of variance over the batch's videos; 0: none
   material_centre: 0.0        # weight of each video's distance to a running mean P of its material, as the GNS reads P; 0: none

@@ -319,6 +319,29 @@ def build_graph(
     )
 
 
+def mirror_graph(graph: Graph, stats: Stats) -> Graph:
+    """``graph`` mirrored left-right about the middle of the box (x -> x_lo + x_hi - x), built
+    from its features: the x components of the velocities and edge vectors change sign, the
+    left and right wall distances swap; the edges stay (mirroring keeps every distance). The
+    same features as :func:`build_graph` of the mirrored window. The box and gravity are
+    mirror-symmetric, so the mirrored state is as physical as the original."""
+    c = (graph.x.shape[1] - 4) // 2
+    x = graph.x.clone()
+    mean, std = stats.vel_mean[0], stats.vel_std[0]
+    x[:, 0 : 2 * c : 2] = -x[:, 0 : 2 * c : 2] - 2 * mean / std  # (-v - m) / s
+    wm, ws = stats.wall_mean, stats.wall_std
+    left, right = 2 * c, 2 * c + 1
+    raw_left, raw_right = graph.x[:, left] * ws[0] + wm[0], graph.x[:, right] * ws[1] + wm[1]
+    x[:, left], x[:, right] = (raw_right - wm[0]) / ws[0], (raw_left - wm[1]) / ws[1]
+    edge_attr = graph.edge_attr.clone()
+    edge_attr[:, 1] = -edge_attr[:, 1] - 2 * stats.edge_mean[1] / stats.edge_std[1]
+    position = graph.position.clone()
+    position[:, 0] = stats.bounds[0].sum() - position[:, 0]
+    velocity = graph.velocity * graph.velocity.new_tensor([-1.0, 1.0])
+    target = None if graph.target is None else graph.target * graph.target.new_tensor([-1.0, 1.0])
+    return Graph(x, graph.edge_index, edge_attr, graph.batch, position, velocity, target)
+
+
 def node_feature_size(history: int) -> int:
     """Size of ``Graph.x``: 2 C velocities + 4 wall distances."""
     return 2 * history + 4

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
-from vdgns.data.features import Graph, Stats, node_feature_size
+from vdgns.data.features import Graph, Stats, mirror_graph, node_feature_size
 from vdgns.data.schema import MATERIALS, REST_SPEED
 from vdgns.models import GNS, VideoEncoder
 
@@ -130,6 +130,14 @@ class Simulator(L.LightningModule):
             states after the first second are mostly moving (snow), its still piles count for
             almost nothing in the loss, and their small acceleration error, which a rollout
             integrates into a drift, is left unfitted. None: no factor (the recipe).
+        mirror_average: outside training (validation, test, every rollout, ``simulate``),
+            predict the mean of the GNS's answer for the state and, mirrored back, for its
+            mirror image (x -> x_lo + x_hi - x: the box and gravity are mirror-symmetric, so
+            the solver's answer is the mirror of its answer). The prediction is then exactly
+            mirror-symmetric, and where the GNS errs differently on a state and its mirror image
+            the two errors partly cancel. Two GNS passes per prediction; training is as
+            without (one pass), so a trained run may be evaluated either way. False: the
+            paper's single pass.
     """
 
     model_name = "simulator"
@@ -151,6 +159,7 @@ class Simulator(L.LightningModule):
         material_balance: float = 0.0,
         phase_balance: bool = False,
         rest_weight: dict[str, float] | None = None,
+        mirror_average: bool = False,
     ) -> None:
         super().__init__()
         factors = torch.ones(len(MATERIALS))
@@ -253,7 +262,17 @@ class Simulator(L.LightningModule):
         raise NotImplementedError
 
     def predict_normalized(self, graph: Graph, encoding: Tensor) -> Tensor:
-        """(N, 2) z-scored accelerations; ``encoding`` (S, P) is appended to every node of its state."""
+        """(N, 2) z-scored accelerations; ``encoding`` (S, P) is appended to every node of its
+        state. With ``mirror_average`` outside training: the mean over the state and its mirror."""
+        pred = self._gns_pass(graph, encoding)
+        if self.training or not self.option("mirror_average"):
+            return pred
+        mirrored = self._gns_pass(mirror_graph(graph, self.stats), encoding)
+        m, s = self.acc_mean[0], self.acc_std[0]
+        back = torch.stack([-mirrored[:, 0] - 2 * m / s, mirrored[:, 1]], dim=1)  # (-a - m) / s
+        return 0.5 * (pred + back)
+
+    def _gns_pass(self, graph: Graph, encoding: Tensor) -> Tensor:
         x = torch.cat([graph.x, encoding[graph.batch]], dim=1)
         return self.gns(x, graph.edge_index, graph.edge_attr)
 
@@ -418,7 +437,7 @@ class VDGNS(Simulator):
             sees it (a ``BatchNorm1d`` without scale and shift; running statistics in
             evaluation), so that P cannot shrink to a constant the GNS ignores. ``False``: the
             paper's P, the encoder's tanh output as it is.
-        phase_balance, rest_weight: see :class:`Simulator`.
+        phase_balance, rest_weight, mirror_average: see :class:`Simulator`.
         material_supervision: weight of a cross-entropy that asks a linear classifier to tell
             the paired video's material from P, added to the training loss. It uses no label
             the paper's training does not: the class-matched pairing already draws each video
@@ -479,6 +498,7 @@ class VDGNS(Simulator):
         encoder_steps: int | None = None,
         encoder_hold: str = "average",
         rest_weight: dict[str, float] | None = None,
+        mirror_average: bool = False,
     ) -> None:
         super().__init__(
             gns,
@@ -490,6 +510,7 @@ class VDGNS(Simulator):
             material_balance,
             phase_balance,
             rest_weight,
+            mirror_average,
         )
         if encoding_noise < 0:
             raise ValueError(
@@ -656,6 +677,7 @@ class Baseline(Simulator):
         phase_balance: bool = False,
         material_codes: dict[str, list[float]] | None = None,
         rest_weight: dict[str, float] | None = None,
+        mirror_average: bool = False,
     ) -> None:
         super().__init__(
             gns,
@@ -667,6 +689,7 @@ class Baseline(Simulator):
             material_balance,
             phase_balance,
             rest_weight,
+            mirror_average,
         )
         self.save_hyperparameters(logger=False)
         codes = torch.eye(len(MATERIALS))
@@ -712,11 +735,12 @@ OPTIONS_BEFORE = {
     "encoder_steps": None,
     "encoder_hold": "trained",
     "rest_weight": None,
+    "mirror_average": False,
 }
 
-#: Options that schedule training without changing what the model is: a ``--fork`` may give
-#: them other values than its source run's.
-SCHEDULE_OPTIONS = frozenset({"encoder_steps", "encoder_hold"})
+#: Options that schedule training or evaluation without changing what is trained: a ``--fork``
+#: may give them other values than its source run's.
+SCHEDULE_OPTIONS = frozenset({"encoder_steps", "encoder_hold", "mirror_average"})
 
 #: ``model.encoder_hold``'s choices.
 ENCODER_HOLDS = ("average", "trained")
