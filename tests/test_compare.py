@@ -36,6 +36,7 @@ def check_comparison(uri: str, run_id: str, vdgns: str, baseline: str) -> None:
     assert tags["vdgns_run"] == vdgns and tags["baseline_run"] == baseline
     assert tags["dataset_hash"] == client.get_run(vdgns).data.tags["dataset_hash"]
     assert tags["dataset_mismatch"] == "false"
+    assert tags["mirror_average"] == "false/false"  # the tiny runs' model.mirror_average
     arts = {a.path for a in client.list_artifacts(run_id, "comparison")}
     assert {
         "comparison/table1.md",

@@ -81,6 +81,7 @@ class Evaluation:
     rollout: dict[str, dict[str, Any]]  # {material: {"mean", "std", "ci95": (T,), "count", ...}}
     metrics: dict[str, float] = field(default_factory=dict)  # the run's latest metric values
     walls: bool | None = None  # the rollouts' integrator walls (None: not recorded, older runs)
+    mirror_average: bool = False  # the run's model.mirror_average (absent: trained before it)
 
 
 @dataclass
@@ -193,9 +194,10 @@ def load_evaluation(uri: str, run) -> Evaluation:
         for m, s in materials.items()
     }
     walls = roll.get("walls")
+    mirror = run.data.params.get("model.mirror_average", "False").lower() == "true"
     return Evaluation(
         run_id, model, one_step, time, rollout, dict(run.data.metrics),
-        None if walls is None else bool(walls),
+        None if walls is None else bool(walls), mirror,
     )  # fmt: skip
 
 
@@ -313,6 +315,7 @@ def log_comparison(uri: str, experiment: str, cmp: Comparison, vdgns_run, baseli
             "unknown" if w is None else str(w).lower()
             for w in (cmp.vdgns.walls, cmp.baseline.walls)
         ),
+        "mirror_average": f"{cmp.vdgns.mirror_average}/{cmp.baseline.mirror_average}".lower(),
     }
     with _new_run(uri, experiment, tags, f"compare-{preset or 'runs'}") as (client, run):
         run_id = run.info.run_id
@@ -411,6 +414,14 @@ def compare(
             f"{walls[0]}, baseline run: walls={walls[1]}): the rollout curves do not compare like "
             f"with like; re-evaluate one with the other's `walls` "
             f"(`python -m vdgns.evaluate --run_id ID`)",
+            file=sys.stderr,
+        )
+    mirror = (cmp.vdgns.mirror_average, cmp.baseline.mirror_average)
+    if mirror[0] != mirror[1]:
+        print(
+            f"WARNING: one run predicts mirror-averaged and the other does not (vdgns run: "
+            f"model.mirror_average={mirror[0]}, baseline run: {mirror[1]}): Table 1 and the "
+            f"rollouts do not compare like with like; train both with the same option",
             file=sys.stderr,
         )
     if log:
