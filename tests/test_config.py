@@ -55,7 +55,7 @@ def test_the_code_defaults_are_the_trained_models():
 
 @pytest.mark.parametrize("model", ["baseline", "vdgns"])
 def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypatch):
-    """``--config conf/rollout_recipe.yaml`` on top of the defaults: the seven changes it names,
+    """``--config conf/rollout_recipe.yaml`` on top of the defaults: the eight changes it names,
     every other noise option and the model's own defaults (VDGNS's material term) as before;
     the overrides its comment gives take back what they say."""
     from vdgns.fit import build_cli
@@ -76,9 +76,9 @@ def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypa
     assert {k: v for k, v in asdict(dm.noise).items() if k not in noise} == {
         k: v for k, v in asdict(dm0.noise).items() if k not in noise
     }
-    weights = ("material_balance", "phase_balance", "rest_weight")
-    assert tuple(hp[k] for k in weights) == (1.0, True, {"snow": 20.0})
-    assert tuple(hp0[k] for k in weights) == (0.0, False, None)
+    weights = ("material_balance", "phase_balance", "rest_weight", "mirror_average")
+    assert tuple(hp[k] for k in weights) == (1.0, True, {"snow": 20.0}, True)
+    assert tuple(hp0[k] for k in weights) == (0.0, False, None, False)
     assert {k: v for k, v in hp.items() if k not in weights} == {
         k: v for k, v in hp0.items() if k not in weights
     }
@@ -87,6 +87,8 @@ def test_the_rollout_recipe_changes_only_what_it_says(model, tiny_data, monkeypa
     assert (dm1.noise.velocity_std, dm1.noise.correct_target) == (2e-4, True)
     _, hp2, _ = built(*recipe, "--model.rest_weight", "null")
     assert hp2["rest_weight"] is None and hp2["material_balance"] == 1.0
+    _, hp3, _ = built(*recipe, "--model.mirror_average", "false")
+    assert hp3["mirror_average"] is False and hp3["rest_weight"] == {"snow": 20.0}
 
 
 def test_a_checkpoint_made_before_the_encoder_options_loads_as_table_2(tmp_path):
