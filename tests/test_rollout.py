@@ -328,3 +328,25 @@ def test_resting_pile_check(baseline, dm):
     assert (fell.height_change["no_walls"] < 0).all()
     with pytest.raises(ValueError, match="at rest"):
         resting.resting_pile(baseline, dm, "sand", start=start, rest_speed=0.0)
+
+
+def test_the_resting_check_on_mirrored_piles(baseline, dm):
+    """``mirrored``: the same piles' mirror images, the solver's motion (a distance) unchanged;
+    a mirror-averaged model moves each mirrored pile as far as the pile itself, the model
+    without the option does not."""
+    from vdgns import resting
+
+    model = copy.deepcopy(baseline)
+    kw = dict(start=300, steps=10, rest_speed=1e-3)
+    motion = {}
+    for option in (False, True):
+        model.hparams.mirror_average = option
+        res = [resting.resting_pile(model, dm, "sand", mirrored=m, **kw) for m in (False, True)]
+        assert res[0].names == res[1].names
+        np.testing.assert_array_equal(res[0].solver_motion, res[1].solver_motion)
+        motion[option] = [r.model_motion["walls"] for r in res]
+    np.testing.assert_allclose(*motion[True], rtol=1e-3, atol=1e-7)
+    assert (
+        np.abs(motion[False][0] - motion[False][1]).max()
+        > 1e3 * np.abs(motion[True][0] - motion[True][1]).max()
+    )

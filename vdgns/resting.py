@@ -146,8 +146,11 @@ def resting_pile(
     max_trajectories: int | None = None,
     rest_speed: float = REST_SPEED,
     tolerance_factor: float = TOLERANCE_FACTOR,
+    mirrored: bool = False,
 ) -> RestingResult:
-    """The resting-pile check and :func:`probe` of ``model`` on the at-rest ``material`` states."""
+    """The resting-pile check and :func:`probe` of ``model`` on the at-rest ``material`` states;
+    with ``mirrored`` on their mirror images about the box's centre line (x -> lo + hi - x: the
+    solver is symmetric, so its motion, a distance, is the same)."""
     from vdgns.evaluation.studies import evaluating
     from vdgns.models.rollout import rollout
 
@@ -162,6 +165,9 @@ def resting_pile(
         )
     c = ds.history
     window, batch, bounds = _windows(ds, trajs, start, c)
+    if mirrored:
+        lo, hi = (float(b) for b in model.stats.bounds[0])
+        window[..., 0] = lo + hi - window[..., 0]
     solver = []
     for k in trajs:
         p = ds.read_positions(k, slice(start, None))
